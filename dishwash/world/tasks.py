@@ -1,0 +1,142 @@
+"""Task checks from ground truth: the columns of the paper's Table I.
+
+- F-On: the water was turned on (the lever went past its on angle).
+- F-Off: it was on, and is off at the end.
+- Pick: the dish was lifted clear of its support while held by both fingers and touching
+  nothing else.
+- Place: at the end the dish is released, at rest, upright, standing in the rack.
+- Rinse: at the end all its dirt is washed off and the water poured out of it.
+- All: all five.
+
+`update_progress` is the plain algorithm over a stream of `WorldState`s; `TaskMonitor` runs it
+inside a Diagram on the station's `world_state` port.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
+
+from dishwash.world.dishes import DishSpec, bowl_capacity
+from dishwash.world.kitchens import KitchenSpec
+from dishwash.world.station import dish_pose
+from dishwash.world.world_state import WorldState
+
+FINGERS = ("fr3_leftfinger", "fr3_rightfinger")
+LIFT_CLEARANCE = 0.03  # m above where it rested
+AT_REST_SPEED = 0.02  # m/s
+UPRIGHT_TILT = math.radians(25.0)
+EMPTY_FRACTION = 0.1  # of the dish's capacity
+COLUMNS = ("F-On", "F-Off", "Pick", "Place", "Rinse", "All")
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """What is checked: which dish, in which kitchen, resting at which height at the start."""
+
+    dish: str
+    spec: DishSpec
+    kitchen: KitchenSpec
+    rest_z: float
+
+
+@dataclass(frozen=True)
+class TaskProgress:
+    water_was_on: bool = False
+    picked: bool = False
+    last: WorldState | None = None
+
+
+def held_by_both_fingers(state: WorldState, dish: str) -> bool:
+    touching = state.contacts.get(dish, set())
+    others = {b for b in touching if b not in FINGERS}
+    return all(f in touching for f in FINGERS) and not others
+
+
+def update_progress(progress: TaskProgress, state: WorldState, task: TaskSpec) -> TaskProgress:
+    lifted = state.X_WO[task.dish].translation()[2] > task.rest_z + LIFT_CLEARANCE
+    return replace(
+        progress,
+        water_was_on=progress.water_was_on or state.water_on,
+        picked=progress.picked or (lifted and held_by_both_fingers(state, task.dish)),
+        last=state,
+    )
+
+
+def in_rack(state: WorldState, task: TaskSpec) -> bool:
+    k = task.kitchen
+    X = state.X_WO[task.dish]
+    p = X.translation()
+    (rx, ry), (lx, ly) = k.rack_center, k.rack_size
+    inside = abs(p[0] - rx) < lx / 2 - 0.01 and abs(p[1] - ry) < ly / 2 - 0.01
+    low = k.counter_height <= p[2] <= k.counter_height + 0.06
+    upright = math.acos(max(-1.0, min(1.0, X.rotation().matrix()[2, 2]))) < UPRIGHT_TILT
+    released = not any(state.touching(task.dish, f) for f in FINGERS)
+    return (inside and low and upright and released and state.touching(task.dish, "rack")
+            and state.speed[task.dish] < AT_REST_SPEED)
+
+
+def rinsed(state: WorldState, task: TaskSpec) -> bool:
+    empty = state.water.get(task.dish, 0.0) <= EMPTY_FRACTION * bowl_capacity(task.spec)
+    return state.dirt_left.get(task.dish, 0) == 0 and empty
+
+
+def success(progress: TaskProgress, task: TaskSpec) -> dict[str, bool]:
+    """The Table I columns for one run, from its progress at the end."""
+    last = progress.last
+    if last is None:
+        return dict.fromkeys(COLUMNS, False)
+    result = {
+        "F-On": progress.water_was_on,
+        "F-Off": progress.water_was_on and not last.water_on,
+        "Pick": progress.picked,
+        "Place": in_rack(last, task),
+        "Rinse": rinsed(last, task),
+    }
+    result["All"] = all(result.values())
+    return result
+
+
+class TaskMonitor(LeafSystem):
+    """Follows the task checks through a simulation.
+
+    .. pydrake_system::
+
+        name: TaskMonitor
+        input_ports:
+        - world_state
+        output_ports:
+        - success
+    """
+
+    def __init__(self, task: TaskSpec, period: float = 0.02):
+        super().__init__()
+        self._task = task
+        self._state_port = self.DeclareAbstractInputPort(
+            "world_state", AbstractValue.Make(WorldState()))
+        self._progress = self.DeclareAbstractState(AbstractValue.Make(TaskProgress()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
+        self.DeclareAbstractOutputPort(
+            "success", lambda: AbstractValue.Make(dict.fromkeys(COLUMNS, False)), self._calc)
+
+    def _update(self, context, state) -> None:
+        old = context.get_abstract_state(self._progress).get_value()
+        new = update_progress(old, self._state_port.Eval(context), self._task)
+        state.get_mutable_abstract_state(self._progress).set_value(new)
+
+    def _calc(self, context, output) -> None:
+        output.set_value(success(context.get_abstract_state(self._progress).get_value(),
+                                 self._task))
+
+
+def task_for(station, dish: str | None = None) -> TaskSpec:
+    """The task on `dish` (default: the scenario's first dish) in a SimStation."""
+    scenario = station.scenario
+    placement = next((d for d in scenario.dishes if dish in (None, d.name)), None)
+    if placement is None:
+        raise ValueError(f"no dish named {dish!r} in the scenario")
+    rest_z = dish_pose(station.kitchen, placement.xyz, placement.rpy_deg).translation()[2]
+    return TaskSpec(placement.name, station.dishes[placement.name], station.kitchen, rest_z)
