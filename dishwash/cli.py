@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         result = args.func(args)
     except ValueError as e:  # bad input: a clear message, no traceback
-        log.error("dishwash %s: %s", args.command, e)
+        print(f"dishwash {args.command}: error: {e}", file=sys.stderr)
         return 2
     if args.json:
         print(json.dumps(result))

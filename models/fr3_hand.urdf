@@ -15,9 +15,14 @@
     <visual name="left_distal_visual"><origin xyz="0.0247487373415 0.01 0.114748737342" rpy="0 0.785398163397 0"/><geometry><box size="0.02 0.012 0.07"/></geometry><material><color rgba="0.2 0.2 0.22 1"/></material></visual>
     <collision name="left_distal_collision"><origin xyz="0.0247487373415 0.01 0.114748737342" rpy="0 0.785398163397 0"/><geometry><box size="0.02 0.012 0.07"/></geometry></collision>
     <visual name="left_pad_visual"><origin xyz="0.0388908729653 0.002 0.128890872965" rpy="0 0.785398163397 0"/><geometry><box size="0.02 0.004 0.03"/></geometry><material><color rgba="0.1 0.1 0.1 1"/></material></visual>
-    <collision name="left_pad_collision"><origin xyz="0.0388908729653 0.002 0.128890872965" rpy="0 0.785398163397 0"/><geometry><box size="0.02 0.004 0.03"/></geometry></collision>
+    <collision name="left_pad_sphere00"><origin xyz="0.0240416305603 0.002 0.125355339059" rpy="0 0 0"/><geometry><sphere radius="0.002"/></geometry><drake:proximity_properties><drake:mu_dynamic value="1.0"/><drake:mu_static value="1.1"/></drake:proximity_properties></collision>
+    <collision name="left_pad_sphere01"><origin xyz="0.0353553390593 0.002 0.11404163056" rpy="0 0 0"/><geometry><sphere radius="0.002"/></geometry><drake:proximity_properties><drake:mu_dynamic value="1.0"/><drake:mu_static value="1.1"/></drake:proximity_properties></collision>
+    <collision name="left_pad_sphere10"><origin xyz="0.0332340187158 0.002 0.134547727215" rpy="0 0 0"/><geometry><sphere radius="0.002"/></geometry><drake:proximity_properties><drake:mu_dynamic value="1.0"/><drake:mu_static value="1.1"/></drake:proximity_properties></collision>
+    <collision name="left_pad_sphere11"><origin xyz="0.0445477272148 0.002 0.123234018716" rpy="0 0 0"/><geometry><sphere radius="0.002"/></geometry><drake:proximity_properties><drake:mu_dynamic value="1.0"/><drake:mu_static value="1.1"/></drake:proximity_properties></collision>
+    <collision name="left_pad_sphere20"><origin xyz="0.0424264068712 0.002 0.14374011537" rpy="0 0 0"/><geometry><sphere radius="0.002"/></geometry><drake:proximity_properties><drake:mu_dynamic value="1.0"/><drake:mu_static value="1.1"/></drake:proximity_properties></collision>
+    <collision name="left_pad_sphere21"><origin xyz="0.0537401153702 0.002 0.132426406871" rpy="0 0 0"/><geometry><sphere radius="0.002"/></geometry><drake:proximity_properties><drake:mu_dynamic value="1.0"/><drake:mu_static value="1.1"/></drake:proximity_properties></collision>
   </link>
-  <frame name="left_pad" link="fr3_leftfinger" xyz="0.0388909 0 0.128891" rpy="0 0.785398163397 0"/>
+  <frame name="left_pad" link="fr3_leftfinger" xyz="0.0388908729653 0 0.128890872965" rpy="0 0.785398163397 0"/>
   <link name="fr3_rightfinger">
     <inertial><origin xyz="0 -0.01 0.045" rpy="0 0 0"/><mass value="0.05"/><inertia ixx="4.16667e-05" iyy="4.16667e-05" izz="1.66667e-06" ixy="0" ixz="0" iyz="0"/></inertial>
     <visual name="right_proximal_visual"><origin xyz="0 -0.01 0.05" rpy="0 0 0"/><geometry><box size="0.02 0.012 0.1"/></geometry><material><color rgba="0.2 0.2 0.22 1"/></material></visual>
@@ -25,9 +30,14 @@
     <visual name="right_distal_visual"><origin xyz="0.0247487373415 -0.01 0.114748737342" rpy="0 0.785398163397 0"/><geometry><box size="0.02 0.012 0.07"/></geometry><material><color rgba="0.2 0.2 0.22 1"/></material></visual>
     <collision name="right_distal_collision"><origin xyz="0.0247487373415 -0.01 0.114748737342" rpy="0 0.785398163397 0"/><geometry><box size="0.02 0.012 0.07"/></geometry></collision>
     <visual name="right_pad_visual"><origin xyz="0.0388908729653 -0.002 0.128890872965" rpy="0 0.785398163397 0"/><geometry><box size="0.02 0.004 0.03"/></geometry><material><color rgba="0.1 0.1 0.1 1"/></material></visual>
-    <collision name="right_pad_collision"><origin xyz="0.0388908729653 -0.002 0.128890872965" rpy="0 0.785398163397 0"/><geometry><box size="0.02 0.004 0.03"/></geometry></collision>
+    <collision name="right_pad_sphere00"><origin xyz="0.0240416305603 -0.002 0.125355339059" rpy="0 0 0"/><geometry><sphere radius="0.002"/></geometry><drake:proximity_properties><drake:mu_dynamic value="1.0"/><drake:mu_static value="1.1"/></drake:proximity_properties></collision>
+    <collision name="right_pad_sphere01"><origin xyz="0.0353553390593 -0.002 0.11404163056" rpy="0 0 0"/><geometry><sphere radius="0.002"/></geometry><drake:proximity_properties><drake:mu_dynamic value="1.0"/><drake:mu_static value="1.1"/></drake:proximity_properties></collision>
+    <collision name="right_pad_sphere10"><origin xyz="0.0332340187158 -0.002 0.134547727215" rpy="0 0 0"/><geometry><sphere radius="0.002"/></geometry><drake:proximity_properties><drake:mu_dynamic value="1.0"/><drake:mu_static value="1.1"/></drake:proximity_properties></collision>
+    <collision name="right_pad_sphere11"><origin xyz="0.0445477272148 -0.002 0.123234018716" rpy="0 0 0"/><geometry><sphere radius="0.002"/></geometry><drake:proximity_properties><drake:mu_dynamic value="1.0"/><drake:mu_static value="1.1"/></drake:proximity_properties></collision>
+    <collision name="right_pad_sphere20"><origin xyz="0.0424264068712 -0.002 0.14374011537" rpy="0 0 0"/><geometry><sphere radius="0.002"/></geometry><drake:proximity_properties><drake:mu_dynamic value="1.0"/><drake:mu_static value="1.1"/></drake:proximity_properties></collision>
+    <collision name="right_pad_sphere21"><origin xyz="0.0537401153702 -0.002 0.132426406871" rpy="0 0 0"/><geometry><sphere radius="0.002"/></geometry><drake:proximity_properties><drake:mu_dynamic value="1.0"/><drake:mu_static value="1.1"/></drake:proximity_properties></collision>
   </link>
-  <frame name="right_pad" link="fr3_rightfinger" xyz="0.0388909 0 0.128891" rpy="0 0.785398163397 0"/>
+  <frame name="right_pad" link="fr3_rightfinger" xyz="0.0388908729653 0 0.128890872965" rpy="0 0.785398163397 0"/>
   <joint name="fr3_finger_joint_left" type="prismatic"><parent link="fr3_hand"/><child link="fr3_leftfinger"/><origin xyz="0 0 0.0584" rpy="0 0 0"/><axis xyz="0 1 0"/><limit lower="0" upper="0.04" velocity="0.2" effort="70.0"/><dynamics damping="2.0"/></joint>
   <transmission name="finger_left_tr"><type>transmission_interface/SimpleTransmission</type><joint name="fr3_finger_joint_left"><hardwareInterface>EffortJointInterface</hardwareInterface></joint><actuator name="finger_left_motor"/></transmission>
   <joint name="fr3_finger_joint_right" type="prismatic"><parent link="fr3_hand"/><child link="fr3_rightfinger"/><origin xyz="0 0 0.0584" rpy="0 0 0"/><axis xyz="0 -1 0"/><limit lower="0" upper="0.04" velocity="0.2" effort="70.0"/><dynamics damping="2.0"/></joint>

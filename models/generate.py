@@ -164,6 +164,33 @@ def _box(name, xyz, rpy, size, rgba, collide=True) -> str:
     return out
 
 
+PAD_SPHERE = 0.002
+PAD_GRID = (3, 2)  # spheres along the pad's length, across its width
+
+
+def _pad_spheres(side: str, sign: int) -> str:
+    """The pad's collision: a grid of small spheres whose surfaces reach the pad face y = 0.
+    Several contact points per pad give the grasp torsional friction (one box-box point
+    contact would let a pinched bowl pivot)."""
+    sb, cb = math.sin(BEND), math.cos(BEND)
+    d_pad = FINGER_DISTAL - PAD_LENGTH / 2
+    out = []
+    n_len, n_wid = PAD_GRID
+    for i in range(n_len):
+        along = d_pad + (i - (n_len - 1) / 2) * (PAD_LENGTH - 2 * PAD_SPHERE) / (n_len - 1)
+        for j in range(n_wid):
+            across = (j - (n_wid - 1) / 2) * (FINGER_WIDTH - 2 * PAD_SPHERE) / (n_wid - 1)
+            # the distal direction is (sin, 0, cos); across the finger is (cos, 0, -sin)
+            xyz = (sb * along + cb * across, sign * PAD_SPHERE,
+                   FINGER_PROXIMAL + cb * along - sb * across)
+            out.append(f'    <collision name="{side}_pad_sphere{i}{j}"><origin xyz="{_fmt(xyz)}" '
+                       f'rpy="0 0 0"/><geometry><sphere radius="{PAD_SPHERE}"/></geometry>'
+                       f'<drake:proximity_properties><drake:mu_dynamic value="1.0"/>'
+                       f'<drake:mu_static value="1.1"/></drake:proximity_properties>'
+                       f'</collision>\n')
+    return "".join(out)
+
+
 def _finger(side: str, sign: int) -> str:
     """One long finger. Its frame sits at the joint; its inner (pad) face is at y = 0 and the
     finger lies on the side y * sign > 0, so at zero opening the two pads touch."""
@@ -191,9 +218,11 @@ def _finger(side: str, sign: int) -> str:
              (FINGER_WIDTH, FINGER_THICK, FINGER_PROXIMAL + 0.01), grey),
         _box(f"{side}_distal", distal_mid, rpy,
              (FINGER_WIDTH, FINGER_THICK, FINGER_DISTAL), grey),
-        _box(f"{side}_pad", pad_mid, rpy, (FINGER_WIDTH, PAD_THICK, PAD_LENGTH), pad),
+        _box(f"{side}_pad", pad_mid, rpy, (FINGER_WIDTH, PAD_THICK, PAD_LENGTH), pad,
+             collide=False),
+        _pad_spheres(side, s),
         "  </link>\n",
-        f'  <frame name="{side}_pad" link="{link}" xyz="{pad_mid[0]:.6g} 0 {pad_mid[2]:.6g}" '
+        f'  <frame name="{side}_pad" link="{link}" xyz="{_fmt((pad_mid[0], 0, pad_mid[2]))}" '
         f'rpy="{_fmt(rpy)}"/>\n',
     ])
 

@@ -21,8 +21,8 @@ from pydrake.systems.primitives import MatrixGain, Multiplexer
 
 from dishwash.world.fr3 import FR3_JOINTS, KQ, KQD, make_control_plant
 
-FINGER_KP = 2000.0  # N/m
-FINGER_KD = 8.0  # N s/m
+FINGER_KP = 20000.0  # N/m: a 2 mm squeeze already gives 40 N, so a grasp holds at the force limit
+FINGER_KD = 30.0  # N s/m
 
 
 def set_fr3_pd_gains(plant: MultibodyPlant, fr3: ModelInstanceIndex) -> None:

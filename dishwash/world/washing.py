@@ -102,7 +102,7 @@ def _opening_under_stream(dish: _Dish, X_WO: RigidTransform, kitchen: KitchenSpe
         return False
     c = X_WO.multiply(np.array([0, 0, dish.spec.height]))
     out = kitchen.outlet_position
-    s = (c - out) @ n / n[2]  # the vertical line through the outlet meets the rim plane
+    s = (out - c) @ n / n[2]  # the vertical line through the outlet meets the rim plane
     p = out - np.array([0, 0, s])
     return bool(np.linalg.norm(p - c) < dish.spec.radius - dish.spec.wall and p[2] < out[2])
 

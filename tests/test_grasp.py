@@ -1,0 +1,83 @@
+"""Grasp physics: a scripted joint-space motion closes the hand on the bowl's rim, lifts it
+10 cm (commanded) and the bowl stays in the hand for 3 s."""
+
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+
+from dishwash.world.station import make_sim_station
+from dishwash.world.tasks import TaskMonitor, held_by_both_fingers, task_for
+
+from conftest import small
+from scripted import add_joint_script, rim_grasp, solve_tcp_ik
+
+LIFT = 0.10
+
+
+@pytest.fixture(scope="module")
+def grasp_run():
+    scenario = small(cameras=1, width=64, height=48)
+    builder = DiagramBuilder()
+    station = builder.AddNamedSystem("station", make_sim_station(scenario=scenario))
+    plant = station.plant()
+    X_WB = plant.GetDefaultFloatingBaseBodyPose(plant.GetBodyByName("bowl"))
+    X_grasp = rim_grasp(X_WB, station.dishes["bowl"], station.kitchen.robot_base)
+
+    def above(dz):
+        return RigidTransform(X_grasp.rotation(), X_grasp.translation() + [0, 0, dz])
+
+    q0 = np.asarray(scenario.q0)
+    q_pre = solve_tcp_ik(station, above(0.08), q0)
+    q_grasp = solve_tcp_ik(station, X_grasp, q_pre)
+    q_lift = solve_tcp_ik(station, above(LIFT), q_grasp)
+    times = [0, 3.0, 4.0, 6.0, 7.0, 9.0, 12.0]
+    add_joint_script(builder, station, times,
+                     [q0, q_pre, q_pre, q_grasp, q_grasp, q_lift, q_lift],
+                     [0, 6.2, 6.8, 12.0], [0.08, 0.08, 0.0, 0.0], force=40.0)
+    monitor = builder.AddNamedSystem("tasks", TaskMonitor(task_for(station)))
+    builder.Connect(station.GetOutputPort("world_state"), monitor.GetInputPort("world_state"))
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    simulator = Simulator(diagram, context)
+    station_context = station.GetMyContextFromRoot(context)
+    plant_context = plant.GetMyContextFromRoot(context)
+    log = []
+    for t in np.arange(0.0, 12.0001, 0.25):
+        simulator.AdvanceTo(t)
+        state = station.GetOutputPort("world_state").Eval(station_context)
+        X_WT = plant.GetFrameByName("tcp").CalcPoseInWorld(plant_context)
+        log.append((t, state, X_WT.inverse().multiply(state.X_WO["bowl"])))
+    success = monitor.GetOutputPort("success").Eval(monitor.GetMyContextFromRoot(context))
+    return X_WB, log, success
+
+
+def test_bowl_is_lifted_and_held_for_3_s(grasp_run):
+    X_WB, log, success = grasp_run
+    rest_z = X_WB.translation()[2]
+    hold = [(t, s, X_TO) for t, s, X_TO in log if t >= 9.0]
+    assert len(hold) >= 12  # 3 s of holding
+    for t, state, _ in hold:
+        assert held_by_both_fingers(state, "bowl"), (t, state.contacts)
+        # clear of the counter; the soft Polymetis gains let the arm sag under the bowl's
+        # weight, so the bowl rises less than the commanded 10 cm
+        assert state.X_WO["bowl"].translation()[2] > rest_z + 0.04, t
+        assert state.hand_opening > 0.004  # the wall is between the pads
+    # No slip: the bowl's pose in the hand stays put while it is held.
+    X_first = hold[0][2]
+    for _, _, X_TO in hold[1:]:
+        assert np.linalg.norm(X_TO.translation() - X_first.translation()) < 0.003
+        angle = np.arccos(np.clip((np.trace(X_first.rotation().inverse().multiply(
+            X_TO.rotation()).matrix()) - 1) / 2, -1, 1))
+        assert angle < np.radians(2)
+    assert success["Pick"]
+    assert not success["Place"] and not success["F-On"] and not success["All"]
+
+
+def test_bowl_rested_until_grasped(grasp_run):
+    X_WB, log, _ = grasp_run
+    for t, state, _ in log:
+        if t <= 6.0:
+            np.testing.assert_allclose(state.X_WO["bowl"].translation(), X_WB.translation(),
+                                       atol=0.003)

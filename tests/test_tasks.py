@@ -1,0 +1,96 @@
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform, RollPitchYaw
+from pydrake.systems.analysis import Simulator
+
+from dishwash.world.dishes import DISHES, bowl_capacity
+from dishwash.world.kitchens import KITCHENS
+from dishwash.world.station import make_sim_station
+from dishwash.world.tasks import TaskMonitor, TaskProgress, TaskSpec, success, update_progress
+from dishwash.world.world_state import WorldState
+
+from conftest import small
+
+LAB = KITCHENS["lab"]
+BOWL = DISHES["blue_bowl"]
+TASK = TaskSpec("bowl", BOWL, LAB, rest_z=LAB.counter_height)
+FINGERS = {"fr3_leftfinger", "fr3_rightfinger"}
+
+
+def state(xyz, *, rpy=(0, 0, 0), water_on=False, contacts=(), dirt=0, water=0.0, speed=0.0):
+    c = {"bowl": set(contacts)}
+    for other in contacts:
+        c.setdefault(other, set()).add("bowl")
+    return WorldState(water_on=water_on, X_WO={"bowl": RigidTransform(RollPitchYaw(rpy), xyz)},
+                      speed={"bowl": speed}, contacts=c, dirt_left={"bowl": dirt},
+                      water={"bowl": water})
+
+
+RACK = [*LAB.rack_center, LAB.counter_height + 0.012]
+COUNTER = [0.2, -0.4, LAB.counter_height]
+
+
+def run(states):
+    p = TaskProgress()
+    for s in states:
+        p = update_progress(p, s, TASK)
+    return success(p, TASK)
+
+
+def test_the_whole_task():
+    r = run([
+        state(COUNTER, contacts=["counter"], dirt=6),
+        state(COUNTER, water_on=True, contacts=["counter"], dirt=6),
+        state([0.2, -0.4, 1.0], water_on=True, contacts=FINGERS, dirt=6),
+        state([0.2, 0.0, 1.1], water_on=True, contacts=FINGERS, dirt=0, water=3e-4),
+        state([0.2, 0.0, 1.1], rpy=(2.5, 0, 0), water_on=True, contacts=FINGERS, water=0.0),
+        state(RACK, water_on=True, contacts=["rack"]),
+        state(RACK, contacts=["rack"]),
+    ])
+    assert r == dict.fromkeys(r, True)
+
+
+@pytest.mark.parametrize("final, failed", [
+    (state(RACK, contacts=["rack", *FINGERS]), "Place"),  # not released
+    (state(RACK, contacts=["rack"], speed=0.2), "Place"),  # still moving
+    (state(RACK, rpy=(np.pi, 0, 0), contacts=["rack"]), "Place"),  # upside down
+    (state(COUNTER, contacts=["counter"]), "Place"),  # not in the rack
+    (state(RACK, contacts=["rack"], dirt=1), "Rinse"),  # ketchup left
+    (state(RACK, contacts=["rack"], water=0.5 * bowl_capacity(BOWL)), "Rinse"),  # not poured
+    (state(RACK, water_on=True, contacts=["rack"]), "F-Off"),  # water left running
+])
+def test_each_failure(final, failed):
+    r = run([
+        state(COUNTER, water_on=True, contacts=["counter"]),
+        state([0.2, -0.4, 1.0], contacts=FINGERS),
+        final,
+    ])
+    assert not r[failed] and not r["All"]
+    assert all(v for k, v in r.items() if k not in (failed, "All"))
+
+
+def test_pick_needs_both_fingers_and_nothing_else():
+    assert not run([state([0.2, -0.4, 1.0], contacts=["fr3_leftfinger"])])["Pick"]
+    assert not run([state([0.2, -0.4, 1.0], contacts=[*FINGERS, "sink"])])["Pick"]
+    assert not run([state([0.2, -0.4, LAB.counter_height + 0.01], contacts=FINGERS)])["Pick"]
+    assert run([state([0.2, -0.4, 1.0], contacts=FINGERS)])["Pick"]
+
+
+def test_monitor_in_a_diagram():
+    """Nothing happens in an idle station: every check is false."""
+    from pydrake.systems.framework import DiagramBuilder
+
+    from dishwash.world.station import hold_still
+    from dishwash.world.tasks import task_for
+
+    builder = DiagramBuilder()
+    station = builder.AddSystem(make_sim_station(scenario=small(cameras=1, width=32,
+                                                                height=24)))
+    monitor = builder.AddSystem(TaskMonitor(task_for(station)))
+    builder.Connect(station.GetOutputPort("world_state"), monitor.get_input_port())
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    hold_still(station, station.GetMyContextFromRoot(context))
+    Simulator(diagram, context).AdvanceTo(0.2)
+    r = monitor.get_output_port().Eval(monitor.GetMyContextFromRoot(context))
+    assert r == dict.fromkeys(r, False)
