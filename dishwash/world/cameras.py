@@ -49,7 +49,7 @@ def camera_poses(k: KitchenSpec) -> list[RigidTransform]:
     sink = np.array([sx, sy, H - 0.05])
     poses = []
     for az, r, h in [(218, 1.2, 0.85), (142, 1.2, 0.85), (252, 1.05, 0.6), (108, 1.05, 0.6),
-                     (180, 1.1, 1.25)]:
+                     (162, 0.95, 1.45)]:
         a = math.radians(az)
         eye = mid + np.array([r * math.cos(a), r * math.sin(a), h])
         poses.append(look_at(eye, mid))

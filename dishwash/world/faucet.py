@@ -11,21 +11,12 @@ from __future__ import annotations
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.geometry import (
-    Cylinder,
-    FramePoseVector,
-    GeometryFrame,
-    GeometryInstance,
-    MakePhongIllustrationProperties,
-    PerceptionProperties,
-    RenderLabel,
-    Rgba,
-    SceneGraph,
-)
+from pydrake.geometry import Cylinder, FramePoseVector, GeometryFrame, Rgba, SceneGraph
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from dishwash.world.kitchens import KitchenSpec
+from dishwash.world.scene_geometry import register_visible
 
 #: Render label of the water stream in label images.
 WATER_LABEL = 900
@@ -81,17 +72,10 @@ class Faucet(LeafSystem):
             self._source_id, GeometryFrame("water_stream")
         )
         length = stream_length(kitchen)
-        geometry = GeometryInstance(
-            RigidTransform([0, 0, -length / 2]), Cylinder(kitchen.stream_radius, length),
-            "water_stream"
-        )
-        geometry_id = scene_graph.RegisterGeometry(self._source_id, self._frame_id, geometry)
-        scene_graph.AssignRole(self._source_id, geometry_id,
-                               MakePhongIllustrationProperties(WATER_RGBA.rgba))
-        perception = PerceptionProperties()
-        perception.AddProperty("phong", "diffuse", WATER_RGBA)
-        perception.AddProperty("label", "id", RenderLabel(WATER_LABEL))
-        scene_graph.AssignRole(self._source_id, geometry_id, perception)
+        register_visible(scene_graph, self._source_id, self._frame_id,
+                         Cylinder(kitchen.stream_radius, length),
+                         RigidTransform([0, 0, -length / 2]), "water_stream", WATER_RGBA,
+                         WATER_LABEL)
         self._lever_port = self.DeclareVectorInputPort("lever_state", 2)
         self.DeclareVectorOutputPort("detent_torque", 1, self._calc_torque)
         self.DeclareVectorOutputPort("water_on", 1, self._calc_water_on)

@@ -15,17 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.geometry import (
-    Cylinder,
-    FramePoseVector,
-    GeometryFrame,
-    GeometryInstance,
-    MakePhongIllustrationProperties,
-    PerceptionProperties,
-    RenderLabel,
-    Rgba,
-    SceneGraph,
-)
+from pydrake.geometry import Cylinder, FramePoseVector, GeometryFrame, Rgba, SceneGraph
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.math import SpatialForce
 from pydrake.multibody.plant import ExternallyAppliedSpatialForce, MultibodyPlant
@@ -35,6 +25,7 @@ from pydrake.systems.framework import LeafSystem
 from dishwash.world.dishes import DIRT_RGBA, DishSpec, bowl_capacity, dirt_points
 from dishwash.world.faucet import PARKED, stream_axis_hits
 from dishwash.world.kitchens import KitchenSpec
+from dishwash.world.scene_geometry import register_visible
 
 WASH_TIME = 1.0  # seconds under the stream to wash a spot off
 SPLASH = 0.02  # the stream washes this far around its cylinder (m)
@@ -157,15 +148,9 @@ class Washing(LeafSystem):
         return self._source_id
 
     def _register_spot(self, scene_graph, frame, spec: DishSpec, label: int, name: str) -> None:
-        rgba = Rgba(*DIRT_RGBA[spec.dirt])
-        geometry = GeometryInstance(RigidTransform(), Cylinder(0.011, 0.0015), f"dirt_{name}")
-        gid = scene_graph.RegisterGeometry(self._source_id, frame, geometry)
-        scene_graph.AssignRole(self._source_id, gid, MakePhongIllustrationProperties(rgba.rgba))
-        perception = PerceptionProperties()
-        perception.AddProperty("phong", "diffuse", rgba)
         # Dirt is part of its dish in label images.
-        perception.AddProperty("label", "id", RenderLabel(label))
-        scene_graph.AssignRole(self._source_id, gid, perception)
+        register_visible(scene_graph, self._source_id, frame, Cylinder(0.011, 0.0015),
+                         RigidTransform(), f"dirt_{name}", Rgba(*DIRT_RGBA[spec.dirt]), label)
 
     def _update(self, context, state) -> None:
         poses = self._poses_port.Eval(context)
