@@ -5,7 +5,7 @@
 # open3d needs the system library libusb-1.0 to import; install it when missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-if ! ldconfig -p | grep -q 'libusb-1.0.so.0'; then
+if ! python3 -c "import ctypes.util, sys; sys.exit(not ctypes.util.find_library('usb-1.0'))"; then
   echo "installing libusb-1.0-0 (needed by open3d)" >&2
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
   $SUDO apt-get update -qq
