@@ -20,9 +20,9 @@ from dataclasses import dataclass, replace
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
+from dishwash.world.assembly import dish_pose
 from dishwash.world.dishes import DishSpec, bowl_capacity
 from dishwash.world.kitchens import KitchenSpec
-from dishwash.world.station import dish_pose
 from dishwash.world.world_state import WorldState
 
 FINGERS = ("fr3_leftfinger", "fr3_rightfinger")
