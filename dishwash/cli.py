@@ -50,9 +50,81 @@ def _bench(args) -> dict:
                          sim_seconds=args.sim_seconds, frames=args.frames)
 
 
+class Progress:
+    """A one-line progress bar on stderr (only when it is a terminal, or when asked)."""
+
+    def __init__(self, label: str, force: bool = False):
+        self._label, self._start = label, time.perf_counter()
+        self._on = force or sys.stderr.isatty()
+        self._last = -1.0
+
+    def __call__(self, done: int, total: int) -> None:
+        now = time.perf_counter()
+        if not self._on or (now - self._last < 0.5 and done < total):
+            return
+        self._last = now
+        rate = done / max(now - self._start, 1e-9)
+        bar = "#" * int(30 * done / total)
+        end = "\n" if done >= total else ""
+        print(f"\r{self._label} [{bar:<30}] {done}/{total} ({rate:.1f}/s)", end=end,
+              file=sys.stderr, flush=True)
+
+
+def _demo(args) -> dict:
+    from dishwash.config import load_scenario
+    from dishwash.recording.synth import demo_scenario, synthesize_demo
+
+    scenario = demo_scenario(load_scenario(args.scenario), args.task, cameras=args.cameras,
+                             width=args.width, height=args.height, fps=args.fps,
+                             noise=args.noise, seed=args.seed)
+    rig = scenario.cameras
+    start = time.perf_counter()
+    out = synthesize_demo(scenario=scenario, task=args.task, out=Path(args.out),
+                          progress=Progress("rendering", args.progress),
+                          overwrite=args.overwrite)
+    seconds = time.perf_counter() - start
+    from dishwash.recording.reader import open_recording
+
+    summary = open_recording(out).summary()
+    frames = summary["frames"] * rig.count
+    return {**summary, "render_seconds": seconds, "camera_frames_per_s": frames / seconds}
+
+
+def _inspect(args) -> dict:
+    from dishwash.recording.reader import open_recording
+
+    recording = open_recording(args.dir)
+    result = recording.summary()
+    if args.verify:
+        result["files_checked"] = recording.verify()
+    return result
+
+
+def _preview(args) -> dict:
+    from dishwash.recording.preview import write_preview
+    from dishwash.recording.reader import open_recording
+
+    recording = open_recording(args.dir)
+    out = write_preview(recording, Path(args.out), progress=Progress("encoding", args.progress))
+    return {"out": str(out), "frames": recording.meta.frame_count}
+
+
 def _summary(command: str, result: dict) -> str:
     if command == "scene":
         return f"wrote {result['out']}: {len(result['cameras'])} views of the {result['kitchen']}"
+    if command == "demo":
+        return (f"wrote {result['path']}: {result['frames']} frames x "
+                f"{len(result['cameras'])} cameras, {result['duration_s']:.1f} s of demonstration"
+                f" in {result['render_seconds']:.0f} s ({result['camera_frames_per_s']:.1f} "
+                "camera frames/s)")
+    if command == "inspect":
+        cams = ", ".join(f"{c['name']} {c['width']}x{c['height']}" for c in result["cameras"])
+        checked = f"; verified {result['files_checked']} files" if "files_checked" in result else ""
+        return (f"{result['path']} ({result['layout']}): {result['frames']} frames at "
+                f"{result['fps']:g} fps = {result['duration_s']:.2f} s; cameras: {cams}; "
+                f"prompts: {result['prompts']}{checked}")
+    if command == "preview":
+        return f"wrote {result['out']} ({result['frames']} frames)"
     if command == "diagrams":
         return f"wrote {len(result['written'])} files: " + ", ".join(result["written"])
     if "realtime_rate_median" in result:
@@ -71,6 +143,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="views.png")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_scene)
+    p = sub.add_parser("demo", help="synthesize a recorded human demonstration")
+    p.add_argument("--scenario", default="lab")
+    p.add_argument("--task", default="wash_bowl", choices=["wash_bowl", "wash_cup", "wash_fork"])
+    p.add_argument("--out", required=True)
+    p.add_argument("--cameras", type=int, default=8)
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--noise", choices=["clean", "realistic"], default=None,
+                   help="default: the scenario's")
+    p.add_argument("--seed", type=int, default=None, help="default: the scenario's")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--progress", action="store_true", help="a progress bar even when piped")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_demo)
+    p = sub.add_parser("inspect", help="describe (and --verify) a recording")
+    p.add_argument("dir")
+    p.add_argument("--verify", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_inspect)
+    p = sub.add_parser("preview", help="tile a recording's cameras into a video")
+    p.add_argument("dir")
+    p.add_argument("--out", required=True)
+    p.add_argument("--progress", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_preview)
     p = sub.add_parser("diagrams", help="write GraphViz renders of the Diagrams")
     from dishwash.diagrams import DIAGRAMS_DIR
 
@@ -96,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     try:
         result = args.func(args)
-    except ValueError as e:  # bad input: a clear message, no traceback
+    except (ValueError, FileExistsError) as e:  # bad input: a clear message, no traceback
         print(f"dishwash {args.command}: error: {e}", file=sys.stderr)
         return 2
     if args.json:

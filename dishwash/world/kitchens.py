@@ -35,7 +35,7 @@ class KitchenSpec:
     faucet_xy: tuple[float, float] = (0.58, 0.0)
     faucet_height: float = 0.32  # spout height above the counter
     spout_length: float = 0.22  # reach of the spout toward -x
-    faucet_type: str = "side_lever"  # "side_lever" (pushed back) or "top_lever" (lifted)
+    faucet_type: str = "side_lever"  # "side_lever" (tipped forward) or "top_lever" (lifted)
     lever_off: float = 0.0
     lever_on: float = 0.55  # the water runs while the lever is past this angle
     lever_damping: float = 0.02
@@ -166,20 +166,39 @@ def _faucet(k: KitchenSpec) -> tuple[str, str, str, tuple]:
     out = k.outlet_position
     outlet = cylinder("outlet", (out[0], out[1], out[2] + 0.01), 0.018, 0.02, OUTLET_GREEN)
     if k.faucet_type == "side_lever":
-        # Hinge on the column's side; the lever stands up and is pushed back (+x) to turn on.
+        # Hinge on the column's side; the lever stands up and is tipped forward (-x) to turn
+        # the water on, back up to turn it off.
         hinge = (fx, fy + 0.045, H + 0.6 * h)
-        axis = (0, 1, 0)
+        axis = (0, -1, 0)
         lever = (cylinder("hub", (0, 0, 0), 0.016, 0.03, chrome, rpy=(math.pi / 2, 0, 0))
-                 + box("handle", (0, 0, 0.055), (0.018, 0.018, 0.09), LEVER_BLUE))
+                 + box("handle", *HANDLES["side_lever"], LEVER_BLUE))
     elif k.faucet_type == "top_lever":
         # Hinge on the column's top; the lever points forward (-x) and is lifted to turn on.
-        hinge = (fx, fy, H + h + 0.035)
+        hinge = (fx, fy, H + h + 0.06)  # high enough for a finger under the handle
         axis = (0, 1, 0)
         lever = (cylinder("hub", (0, 0, 0), 0.02, 0.03, chrome, rpy=(math.pi / 2, 0, 0))
-                 + box("handle", (-0.06, 0, 0.005), (0.10, 0.018, 0.014), LEVER_BLUE))
+                 + box("handle", *HANDLES["top_lever"], LEVER_BLUE))
     else:
         raise ValueError(f"unknown faucet_type {k.faucet_type!r}; valid: side_lever, top_lever")
     return faucet, outlet, lever, (hinge, axis)
+
+
+# The lever's handle (centre, size) in the lever frame, per faucet type.
+HANDLES = {
+    "side_lever": ((0.0, 0.0, 0.055), (0.018, 0.018, 0.09)),  # stands up, tipped forward
+    "top_lever": ((-0.06, 0.0, 0.005), (0.10, 0.018, 0.014)),  # points forward, lifted
+}
+
+
+def lever_push_point(k: KitchenSpec, turn_on: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Where a finger pushes the handle to turn the water on (or off), in the lever frame:
+    a point on the handle's surface and the surface's outward normal there."""
+    (cx, cy, cz), (sx, sy, sz) = HANDLES[k.faucet_type]
+    if k.faucet_type == "side_lever":  # near the top, on the back face (on) or front (off)
+        sign = 1.0 if turn_on else -1.0
+        return np.array([cx + sign * sx / 2, cy, cz + 0.3 * sz]), np.array([sign, 0.0, 0.0])
+    sign = -1.0 if turn_on else 1.0  # near the tip, from below (on) or above (off)
+    return np.array([cx - 0.35 * sx, cy, cz + sign * sz / 2]), np.array([0.0, 0.0, sign])
 
 
 def _rack(k: KitchenSpec) -> str:

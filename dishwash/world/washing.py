@@ -147,6 +147,20 @@ class Washing(LeafSystem):
     def source_id(self):
         return self._source_id
 
+    @property
+    def state_index(self):
+        return self._state_index
+
+    def dirt_points(self, dish: str) -> tuple[np.ndarray, np.ndarray]:
+        """The dish's dirt spots and their surface normals in its own frame."""
+        d = next(d for d in self._dishes if d.name == dish)
+        return d.points_O, d.normals_O
+
+    def step(self, old: WashState, poses, water: bool, dt: float) -> WashState:
+        """The wash state after `dt` with the dishes at `poses` (indexed by body)."""
+        return WashState({d.name: step_dish(old.dishes[d.name], d, poses[d.body_index], water,
+                                            self._kitchen, dt) for d in self._dishes})
+
     def _register_spot(self, scene_graph, frame, spec: DishSpec, label: int, name: str) -> None:
         # Dirt is part of its dish in label images.
         register_visible(scene_graph, self._source_id, frame, Cylinder(0.011, 0.0015),
@@ -156,12 +170,8 @@ class Washing(LeafSystem):
         poses = self._poses_port.Eval(context)
         on = bool(self._water_port.Eval(context)[0] > 0.5)
         old = context.get_abstract_state(self._state_index).get_value()
-        new = WashState({
-            d.name: step_dish(old.dishes[d.name], d, poses[d.body_index], on, self._kitchen,
-                              UPDATE_PERIOD)
-            for d in self._dishes
-        })
-        state.get_mutable_abstract_state(self._state_index).set_value(new)
+        state.get_mutable_abstract_state(self._state_index).set_value(
+            self.step(old, poses, on, UPDATE_PERIOD))
 
     def _calc_poses(self, context, output) -> None:
         poses = self._poses_port.Eval(context)

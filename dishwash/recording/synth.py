@@ -1,0 +1,137 @@
+"""The demonstration synthesizer: a scripted human demonstration, rendered by the station's
+cameras, written as a recording with its ground truth kept apart in `ground_truth/`.
+
+The recording starts with about a second of the empty kitchen (no dish, no hand), then the
+task (`script.build_script`). Sensor noise follows the scenario's noise profile; the
+calibration written beside the frames carries that profile's calibration error, the true one
+is in `ground_truth/calibration.json`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from dishwash.config import DishPlacement, Scenario
+from dishwash.recording.format import CameraInfo, RecordingMeta
+from dishwash.recording.noise import calibrated, get_profile, noisy_depth, noisy_rgb
+from dishwash.recording.script import TASKS, build_script
+from dishwash.recording.writer import RecordingWriter, write_json, write_png
+from dishwash.world.demo_scene import DemoScene
+from dishwash.world.dishes import SEEN, get_dish
+
+log = logging.getLogger(__name__)
+LEVER_PROMPT = "the blue faucet lever"
+OUTLET_PROMPT = "the green water outlet"
+HAND_PROMPT = "a human hand"
+
+
+def demo_scenario(scenario: Scenario, task: str, *, cameras: int | None = None,
+                  width: int | None = None, height: int | None = None,
+                  fps: float | None = None, noise: str | None = None,
+                  seed: int | None = None) -> Scenario:
+    """The scenario with one dish for `task` (the scenario's own dish of that kind, else the
+    seen one at its first dish's place) and the command line's camera and noise choices."""
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; valid: {', '.join(TASKS)}")
+    kind = TASKS[task]
+    dish = next((d for d in scenario.dishes if get_dish(d.dish).kind == kind), None)
+    if dish is None:
+        if not scenario.dishes:
+            raise ValueError("the scenario has no dish placement to put the dish at")
+        first = scenario.dishes[0]
+        key = next(k for k in SEEN if get_dish(k).kind == kind)
+        # A cup's handle faces the person; a fork lies along the counter's edge.
+        yaw = {"cup": 180.0, "fork": 90.0}.get(kind, first.rpy_deg[2])
+        dish = DishPlacement(name=kind, dish=key, xyz=list(first.xyz),
+                             rpy_deg=[0.0, 0.0, yaw])
+    rig = dataclasses.replace(
+        scenario.cameras, count=cameras or scenario.cameras.count,
+        width=width or scenario.cameras.width, height=height or scenario.cameras.height,
+        fps=fps or scenario.cameras.fps)
+    get_profile(noise or scenario.noise)
+    return dataclasses.replace(scenario, dishes=[dish], cameras=rig, noise=noise or scenario.noise,
+                               random_seed=scenario.random_seed if seed is None else seed)
+
+
+def _camera_infos(scene: DemoScene) -> list[CameraInfo]:
+    return [CameraInfo(c.name, c.width, c.height, c.K, c.X_WC, c.depth_unit)
+            for c in scene.camera_calibration()]
+
+
+def _pose(X) -> list | None:
+    return None if X is None else np.round(X.GetAsMatrix4(), 7).tolist()
+
+
+def synthesize_demo(*, scenario: Scenario, task: str, out: Path,
+                    progress: Callable[[int, int], None] | None = None,
+                    overwrite: bool = False) -> Path:
+    """Renders the demonstration of `task` in `scenario` (see `demo_scenario`) to `out`."""
+    scene = DemoScene(scenario)
+    script = build_script(scene, task, np.random.default_rng(scenario.random_seed))
+    fps = scenario.cameras.fps
+    frames = math.ceil(script.duration * fps)
+    profile = get_profile(scenario.noise)
+    noise_rng = np.random.default_rng([scenario.random_seed, 1])
+    truth = _camera_infos(scene)
+    reported = [calibrated(c, noise_rng, profile) for c in truth]
+    (dish, spec), = scene.dishes.items()
+    labels = scene.labels()
+    context = scene.CreateDefaultContext()
+    names = scene.camera_names
+    per_frame = []
+    with RecordingWriter(Path(out), truth, overwrite=overwrite) as writer:
+        gt = writer.root / "ground_truth"
+        for name in names:
+            (gt / "labels" / name).mkdir(parents=True)
+        for i in range(frames):
+            t = i / fps
+            state = script.state(t)
+            scene.set_hand(context, state.X_WH, state.grip)
+            for name, X in state.dishes.items():
+                scene.set_dish(context, name, X)
+            scene.set_lever(context, state.lever)
+            wash = scene.wash(context, 1.0 / fps)
+            images = {}
+            for name in names:
+                rgb, depth, label = scene.render(context, name)
+                images[name] = (noisy_rgb(rgb, noise_rng, profile),
+                                noisy_depth(depth, rgb, noise_rng, profile))
+                write_png(gt / "labels" / name / f"{i:06d}.png", label.astype(np.uint16))
+            writer.frame(images)
+            per_frame.append({
+                "t": round(t, 6), "hand": _pose(state.X_WH),
+                "objects": {n: _pose(X) for n, X in state.dishes.items()},
+                "lever": round(state.lever, 6), "water_on": scene.water_running(context),
+                "dirt_left": {n: int((~w.washed).sum()) for n, w in wash.dishes.items()},
+                "water_m3": {n: w.water for n, w in wash.dishes.items()},
+                "contacts": sorted(list(p) for p in scene.contacts(context)),
+            })
+            if progress:
+                progress(i + 1, frames)
+        write_json(gt / "frames.json", per_frame)
+        write_json(gt / "primitives.json", script.primitives)
+        write_json(gt / "script.json", [{"name": s.name, "start": round(s.start, 6),
+                                         "duration": round(s.duration, 6)}
+                                        for s in script.segments])
+        write_json(gt / "calibration.json", {"cameras": [c.to_json() for c in truth]})
+        write_json(gt / "labels.json", {str(k): v for k, v in sorted(labels.items())})
+        write_json(gt / "scenario.json", {"task": task, "kitchen": scenario.kitchen,
+                                          "dish": {"name": dish, "key": next(
+                                              d.dish for d in scenario.dishes)},
+                                          "noise": scenario.noise,
+                                          "seed": scenario.random_seed})
+        empty = min(frames, math.ceil(script.empty_until * fps - 1e-9))
+        meta = RecordingMeta(
+            fps, frames, [round(i / fps, 6) for i in range(frames)],
+            {dish: spec.prompt, "lever": LEVER_PROMPT, "outlet": OUTLET_PROMPT,
+             "hand": HAND_PROMPT}, (0, empty),
+            f"dishwash synthetic demonstration: {task} in the {scenario.kitchen} kitchen")
+        path = writer.finish(meta, reported)
+    log.info("wrote %s: %d frames x %d cameras", path, frames, len(names))
+    return path
