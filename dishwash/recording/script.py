@@ -90,9 +90,10 @@ class ScriptWriter:
     def __init__(self, scene, rng: np.random.Generator, start: State, empty_s: float):
         self.scene, self.rng = scene, rng
         self.context = scene.CreateDefaultContext()
-        self.script = Script(empty_until=empty_s)
+        self.script = Script()
         hidden = State(None, OPEN, dict.fromkeys(start.dishes), start.lever)
         self._add("empty scene", empty_s, lambda s: hidden)
+        self.script.empty_until = self.t
         self.state = start
         self.held: tuple[str, RigidTransform] | None = None  # (dish, X_HO)
 
