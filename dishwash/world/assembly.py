@@ -164,3 +164,29 @@ def labels(plant: MultibodyPlant) -> dict[int, str]:
         instance = plant.GetModelInstanceName(body.model_instance())
         out[i] = instance if instance in AGENTS else body.name()
     return out
+
+
+class WorldFacts:
+    """What a Diagram built around a `World` (in `self._world`) tells downstream code."""
+
+    _world: World
+
+    @property
+    def kitchen(self) -> KitchenSpec:
+        return self._world.kitchen
+
+    @property
+    def dishes(self) -> dict[str, DishSpec]:
+        return dict(self._world.dishes)
+
+    @property
+    def camera_names(self) -> list[str]:
+        return [c.name for c in self._world.camera_configs]
+
+    def camera_calibration(self) -> list[CameraCalibration]:
+        return list(self._world.calibration)
+
+    def labels(self) -> dict[int, str]:
+        """Render label -> what it marks: kitchen parts and dishes by body name, the robot
+        and the human hand by model instance, and 'water'."""
+        return labels(self._world.plant)

@@ -22,8 +22,8 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.tree import BodyIndex
 from pydrake.systems.framework import Diagram, DiagramBuilder
 
-from dishwash.world.assembly import CameraCalibration, add_world, export_cameras, labels
-from dishwash.world.dishes import DishSpec, profile_mesh
+from dishwash.world.assembly import WorldFacts, add_world, export_cameras
+from dishwash.world.dishes import profile_mesh
 from dishwash.world.faucet import PARKED, water_on
 from dishwash.world.hand import Grip, HandKinematics, hand_sdf
 from dishwash.world.kitchens import KitchenSpec
@@ -54,7 +54,7 @@ def _stream_hits(scene, X_WO: RigidTransform, kitchen: KitchenSpec) -> bool:
     return bool((t < out[2] - kitchen.sink_bottom_z).any())
 
 
-class DemoScene(Diagram):
+class DemoScene(WorldFacts, Diagram):
     """The demonstration's scene; see the module docstring."""
 
     def __init__(self, scenario):
@@ -177,20 +177,3 @@ class DemoScene(Diagram):
     def dirt_points(self, dish: str) -> tuple[np.ndarray, np.ndarray]:
         return self._world.washing.dirt_points(dish)
 
-    @property
-    def kitchen(self) -> KitchenSpec:
-        return self._world.kitchen
-
-    @property
-    def dishes(self) -> dict[str, DishSpec]:
-        return dict(self._world.dishes)
-
-    @property
-    def camera_names(self) -> list[str]:
-        return [c.name for c in self._world.camera_configs]
-
-    def camera_calibration(self) -> list[CameraCalibration]:
-        return list(self._world.calibration)
-
-    def labels(self) -> dict[int, str]:
-        return labels(self._world.plant)

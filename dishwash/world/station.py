@@ -35,13 +35,12 @@ from dishwash.config import Scenario
 from dishwash.world.assembly import (
     DEPTH_UNIT,
     CameraCalibration,
+    WorldFacts,
     add_world,
     dish_pose,
     export_cameras,
-    labels,
 )
 from dishwash.world.controllers import HandController, add_fr3_controller, set_fr3_pd_gains
-from dishwash.world.dishes import DishSpec
 from dishwash.world.fr3 import FINGER_JOINTS, add_fr3_and_hand
 from dishwash.world.kitchens import KitchenSpec
 from dishwash.world.world_state import WorldStateReporter
@@ -50,7 +49,7 @@ __all__ = ["DEPTH_UNIT", "CameraCalibration", "SimStation", "dish_pose", "hold_s
            "make_sim_station"]
 
 
-class SimStation(Diagram):
+class SimStation(WorldFacts, Diagram):
     """The sim station as a Diagram; see the module docstring for its ports."""
 
     def __init__(self, scenario: Scenario):
@@ -126,24 +125,6 @@ class SimStation(Diagram):
     def scenario(self) -> Scenario:
         return self._scenario
 
-    @property
-    def kitchen(self) -> KitchenSpec:
-        return self._world.kitchen
-
-    @property
-    def dishes(self) -> dict[str, DishSpec]:
-        return dict(self._world.dishes)
-
-    @property
-    def camera_names(self) -> list[str]:
-        return [c.name for c in self._world.camera_configs]
-
-    def camera_calibration(self) -> list[CameraCalibration]:
-        return list(self._world.calibration)
-
-    def labels(self) -> dict[int, str]:
-        """Render label -> what it marks: kitchen parts, dishes, 'fr3', 'hand', 'water'."""
-        return labels(self._world.plant)
 
 
 def make_sim_station(*, scenario: Scenario) -> SimStation:
