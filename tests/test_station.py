@@ -78,12 +78,13 @@ def test_label_images_hold_every_dish_and_the_lever(station_8):
     labels = {name: label for label, name in s.labels().items()}
     wanted = [*s.dishes, "lever", "outlet", "rack", "faucet"]
     seen_by = dict.fromkeys(wanted, 0)
-    for i, name in enumerate(s.camera_names):
+    all_in_one = 0
+    for name in s.camera_names:
         image = s.GetOutputPort(f"{name}.label_image").Eval(context).data
         for thing in wanted:
             seen_by[thing] += bool((image == labels[thing]).any())
-        if i == 0:
-            assert all((image == labels[t]).any() for t in [*s.dishes, "lever"])
+        all_in_one += all((image == labels[t]).any() for t in [*s.dishes, "lever"])
+    assert all_in_one >= 2  # label images that hold every dish and the lever at once
     assert all(n >= 3 for n in seen_by.values()), seen_by
 
 

@@ -23,7 +23,7 @@ from pydrake.multibody.tree import BodyIndex, ModelInstanceIndex
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import CameraConfig, RgbdSensor
 
-from dishwash.world.cameras import camera_configs
+from dishwash.world.cameras import camera_configs, intrinsic_matrix
 from dishwash.world.dishes import DishSpec, dish_sdf, get_dish
 from dishwash.world.faucet import WATER_LABEL, Faucet
 from dishwash.world.kitchens import KitchenSpec, get_kitchen, kitchen_sdf
@@ -143,7 +143,7 @@ def _add_cameras(builder, sg, kitchen, rig):
         sensors[config.name] = sensor
         calibration.append(CameraCalibration(
             config.name, config.width, config.height,
-            np.array(color.core().intrinsics().intrinsic_matrix()), X_WC.GetAsMatrix4()))
+            intrinsic_matrix(color), X_WC.GetAsMatrix4()))
     return configs, calibration, sensors
 
 

@@ -72,7 +72,9 @@ def camera_configs(k: KitchenSpec, rig: CameraRig) -> list[CameraConfig]:
         c.name = f"camera{i}"
         c.width, c.height, c.fps = rig.width, rig.height, rig.fps
         c.focal = CameraConfig.FocalLength(x=f, y=f)
-        c.center_x, c.center_y = rig.width / 2 - 0.5, rig.height / 2 - 0.5
+        # Drake puts pixel (u, v)'s centre at (u + 0.5, v + 0.5): this centre is the usual
+        # (w - 1) / 2 in the integer-pixel-centre convention of `intrinsic_matrix` below.
+        c.center_x, c.center_y = rig.width / 2, rig.height / 2
         c.clipping_near, c.clipping_far = 0.05, 10.0
         c.z_near, c.z_far = 0.2, 4.0  # D435 minimum range
         c.X_PB = Transform(X_WC)
@@ -81,3 +83,13 @@ def camera_configs(k: KitchenSpec, rig: CameraRig) -> list[CameraConfig]:
         c.background.set(0.85, 0.88, 0.92, 1.0)
         configs.append(c)
     return configs
+
+
+def intrinsic_matrix(camera) -> np.ndarray:
+    """K of a Drake render camera in the usual convention (OpenCV's, and the recordings'):
+    pixel (u, v) has its centre at (u, v). Drake's own intrinsics put it at (u + 0.5, v + 0.5);
+    deprojecting with them unchanged shifts every point by half a pixel."""
+    K = np.array(camera.core().intrinsics().intrinsic_matrix())
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    return K

@@ -1,0 +1,1 @@
+"""The learning module: contacts, primitives and the policy learned from one demonstration."""

@@ -1,0 +1,133 @@
+"""Point cloud registration (paper step b): deproject each camera's depth with its
+intrinsics, transform by its extrinsics into the world frame, fuse, crop to the workspace and
+voxel-downsample, keeping colours.
+
+`deproject` and `fuse` are the algorithm; `PointCloudFusion` is the Drake system around them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
+from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
+
+from dishwash.recording.format import CameraInfo
+
+
+@dataclass
+class Cloud:
+    """Points in the world frame with RGB colours in [0, 1] (N x 3 each)."""
+
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def to_open3d(self) -> o3d.geometry.PointCloud:
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points))
+        pcd.colors = o3d.utility.Vector3dVector(self.colors)
+        return pcd
+
+    @staticmethod
+    def from_open3d(pcd: o3d.geometry.PointCloud) -> Cloud:
+        return Cloud(np.asarray(pcd.points).copy(), np.asarray(pcd.colors).copy())
+
+    @staticmethod
+    def concatenate(clouds) -> Cloud:
+        clouds = [c for c in clouds if len(c)]
+        if not clouds:
+            return Cloud()
+        return Cloud(np.vstack([c.points for c in clouds]), np.vstack([c.colors for c in clouds]))
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """An axis-aligned box in the world frame (m)."""
+
+    lower: tuple[float, float, float] = (-0.6, -1.0, 0.3)
+    upper: tuple[float, float, float] = (0.9, 1.0, 2.0)
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        return np.all((points >= self.lower) & (points <= self.upper), axis=1)
+
+
+def deproject(depth_m: np.ndarray, K: np.ndarray, X_WC: np.ndarray, rgb: np.ndarray | None = None,
+              mask: np.ndarray | None = None, stride: int = 1,
+              max_depth: float = 4.0) -> Cloud:
+    """Pixels with depth (and in `mask`) as world points: p_W = X_WC (z K^-1 [u, v, 1])."""
+    d = depth_m[::stride, ::stride]
+    v, u = np.mgrid[0:depth_m.shape[0]:stride, 0:depth_m.shape[1]:stride]
+    keep = (d > 0) & (d < max_depth) & np.isfinite(d)
+    if mask is not None:
+        keep &= mask[::stride, ::stride]
+    z = d[keep].astype(np.float64)
+    x = (u[keep] - K[0, 2]) * z / K[0, 0]
+    y = (v[keep] - K[1, 2]) * z / K[1, 1]
+    p_C = np.column_stack([x, y, z])
+    p_W = p_C @ X_WC[:3, :3].T + X_WC[:3, 3]
+    if rgb is None:
+        colors = np.full((len(p_W), 3), 0.5)
+    else:
+        colors = rgb[::stride, ::stride][keep][:, :3].astype(np.float64) / 255.0
+    return Cloud(p_W, colors)
+
+
+def fuse(views, workspace: Workspace | None = None, voxel: float = 0.005) -> Cloud:
+    """Fuses (depth_m, K, X_WC, rgb, mask) views into one world cloud, cropped to the
+    workspace and downsampled to one point per `voxel` (colours averaged)."""
+    cloud = Cloud.concatenate(deproject(*view) for view in views)
+    if workspace is not None and len(cloud):
+        keep = workspace.contains(cloud.points)
+        cloud = Cloud(cloud.points[keep], cloud.colors[keep])
+    if voxel > 0 and len(cloud):
+        cloud = Cloud.from_open3d(cloud.to_open3d().voxel_down_sample(voxel))
+    return cloud
+
+
+def depth_image_to_metres(image: ImageDepth32F) -> np.ndarray:
+    d = np.array(image.data[:, :, 0], dtype=np.float32)
+    d[~np.isfinite(d)] = 0
+    return d
+
+
+class PointCloudFusion(LeafSystem):
+    """Fuses the cameras' depth images into one coloured cloud in the world frame.
+
+    .. pydrake_system::
+
+        name: PointCloudFusion
+        input_ports:
+        - camera0.rgb_image
+        - camera0.depth_image
+        - ...
+        output_ports:
+        - cloud
+
+    Depth inputs are `ImageDepth32F` in metres; `cloud` is a `Cloud` (world frame).
+    """
+
+    def __init__(self, cameras: list[CameraInfo], workspace: Workspace | None = None,
+                 voxel: float = 0.005, stride: int = 1):
+        super().__init__()
+        self._cameras = cameras
+        self._workspace, self._voxel, self._stride = workspace or Workspace(), voxel, stride
+        self._rgb, self._depth = {}, {}
+        for cam in cameras:
+            self._rgb[cam.name] = self.DeclareAbstractInputPort(
+                f"{cam.name}.rgb_image", AbstractValue.Make(ImageRgba8U()))
+            self._depth[cam.name] = self.DeclareAbstractInputPort(
+                f"{cam.name}.depth_image", AbstractValue.Make(ImageDepth32F()))
+        self.DeclareAbstractOutputPort("cloud", lambda: AbstractValue.Make(Cloud()), self._calc)
+
+    def _calc(self, context, output) -> None:
+        views = []
+        for cam in self._cameras:
+            depth = depth_image_to_metres(self._depth[cam.name].Eval(context))
+            rgb = np.array(self._rgb[cam.name].Eval(context).data)
+            views.append((depth, cam.K, cam.X_WC, rgb, None, self._stride))
+        output.set_value(fuse(views, self._workspace, self._voxel))

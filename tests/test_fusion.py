@@ -1,0 +1,159 @@
+"""Point cloud fusion: on a rendered box seen by two cameras, and on data nobody here made."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pytest
+from pydrake.geometry import Box, MakeRenderEngineVtk, RenderEngineVtkParams
+from pydrake.math import RigidTransform
+from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.sensors import CameraConfig, RgbdSensor
+
+from dishwash.recording.format import CameraInfo
+from dishwash.vision.fusion import Cloud, PointCloudFusion, Workspace, deproject, fuse
+from dishwash.world.cameras import intrinsic_matrix, look_at
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "open3d-rgbd"
+BOX = np.array([0.3, 0.2, 0.1])  # centred at the origin
+
+
+def _two_camera_box():
+    builder = DiagramBuilder()
+    plant, sg = AddMultibodyPlant(MultibodyPlantConfig(time_step=0.0), builder)
+    from pydrake.multibody.tree import SpatialInertia
+
+    body = plant.AddRigidBody("box", SpatialInertia.SolidBoxWithMass(1.0, *BOX))
+    plant.RegisterVisualGeometry(body, RigidTransform(), Box(*BOX), "box", [0.8, 0.3, 0.2, 1])
+    plant.WeldFrames(plant.world_frame(), body.body_frame())
+    plant.Finalize()
+    sg.AddRenderer("vtk", MakeRenderEngineVtk(RenderEngineVtkParams()))
+    cams, sensors = [], []
+    for i, eye in enumerate([(0.9, 0.3, 0.7), (-0.6, -0.7, 0.6)]):
+        config = CameraConfig()
+        config.width, config.height = 160, 120
+        config.focal = CameraConfig.FocalLength(x=150.0, y=150.0)
+        config.renderer_name = "vtk"
+        color, depth = config.MakeCameras()
+        X_WC = look_at(eye, (0, 0, 0))
+        sensor = builder.AddSystem(RgbdSensor(sg.world_frame_id(), X_WC, color, depth))
+        builder.Connect(sg.get_query_output_port(), sensor.query_object_input_port())
+        K = intrinsic_matrix(color)
+        cams.append(CameraInfo(f"camera{i}", 160, 120, K, X_WC.GetAsMatrix4()))
+        sensors.append(sensor)
+        builder.ExportOutput(sensor.color_image_output_port(), f"camera{i}.rgb_image")
+        builder.ExportOutput(sensor.depth_image_32F_output_port(), f"camera{i}.depth_image")
+    return builder.Build(), cams
+
+
+def _distance_to_box_surface(p):
+    q = np.abs(p) - BOX / 2
+    outside = np.linalg.norm(np.maximum(q, 0), axis=1)
+    inside = np.minimum(np.max(q, axis=1), 0)
+    return np.abs(outside + inside)
+
+
+def test_two_cameras_see_the_box_faces_in_place():
+    diagram, cams = _two_camera_box()
+    fusion = PointCloudFusion(cams, Workspace((-1, -1, -1), (1, 1, 1)), voxel=0.004)
+    builder = DiagramBuilder()
+    scene = builder.AddSystem(diagram)
+    fusion = builder.AddSystem(fusion)
+    for c in cams:
+        builder.Connect(scene.GetOutputPort(f"{c.name}.rgb_image"),
+                        fusion.GetInputPort(f"{c.name}.rgb_image"))
+        builder.Connect(scene.GetOutputPort(f"{c.name}.depth_image"),
+                        fusion.GetInputPort(f"{c.name}.depth_image"))
+    root = builder.Build()
+    context = root.CreateDefaultContext()
+    cloud = fusion.GetOutputPort("cloud").Eval(fusion.GetMyContextFromRoot(context))
+    assert len(cloud) > 500
+    assert np.percentile(_distance_to_box_surface(cloud.points), 95) < 0.001
+    # faces seen from the two sides: +x, +y (camera 0), -x, -y (camera 1) and the top
+    for axis, sign in [(0, 1), (1, 1), (0, -1), (1, -1), (2, 1)]:
+        on_face = np.abs(cloud.points[:, axis] - sign * BOX[axis] / 2) < 0.003
+        assert on_face.sum() > 30, (axis, sign)
+    inner = (np.abs(cloud.points[:, 0]) < BOX[0] / 2 - 0.01) & (
+        np.abs(cloud.points[:, 1]) < BOX[1] / 2 - 0.01)
+    assert not (inner & (np.abs(cloud.points[:, 2] + BOX[2] / 2) < 0.003)).any()  # bottom
+    r, g, b = np.median(cloud.colors, axis=0)
+    assert r > g > b  # the box's orange survives (shaded by the lights)
+
+
+def test_deproject_known_pixel():
+    K = np.array([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
+    depth = np.zeros((80, 100), np.float32)
+    depth[40, 70] = 2.0
+    X = np.eye(4)
+    X[:3, 3] = [1, 2, 3]
+    cloud = deproject(depth, K, X)
+    np.testing.assert_allclose(cloud.points, [[1 + 0.4, 2.0, 5.0]])
+    mask = np.zeros_like(depth, bool)
+    assert len(deproject(depth, K, X, mask=mask)) == 0
+
+
+def test_crop_and_voxel():
+    pts = np.random.default_rng(0).uniform(-1, 1, (5000, 3))
+    cloud = Cloud(pts, np.ones_like(pts))
+    ws = Workspace((-0.5, -0.5, -0.5), (0.5, 0.5, 0.5))
+    kept = fuse([], ws)
+    assert len(kept) == 0
+    down = Cloud.from_open3d(cloud.to_open3d().voxel_down_sample(0.2))
+    assert len(down) < len(cloud)
+    assert ws.contains(np.zeros((1, 3)))[0] and not ws.contains(np.ones((1, 3)))[0]
+
+
+needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"{DATA} is absent (shared test data "
+                                "lives beside the checkout)")
+
+
+def _icl_frames():
+    K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
+    lines = (DATA / "trajectory.log").read_text().split()
+    poses = []
+    for i in range(5):
+        block = lines[i * 19 + 3:(i + 1) * 19]
+        poses.append(np.array(block, float).reshape(4, 4))
+    frames = []
+    for i in range(5):
+        depth = cv2.imread(str(DATA / "depth" / f"{i:05d}.png"), cv2.IMREAD_UNCHANGED) / 1000.0
+        rgb = cv2.cvtColor(cv2.imread(str(DATA / "color" / f"{i:05d}.jpg")), cv2.COLOR_BGR2RGB)
+        frames.append((depth.astype(np.float32), K, poses[i], rgb))
+    return frames
+
+
+def _icp(source: Cloud, target: Cloud, threshold=0.03):
+    s, t = source.to_open3d(), target.to_open3d()
+    t.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05, max_nn=30))
+    return o3d.pipelines.registration.registration_icp(
+        s, t, threshold, np.eye(4), o3d.pipelines.registration.TransformationEstimationPointToPlane())
+
+
+@needs_data
+def test_external_frames_fuse_consistently():
+    """Frames 0-1 and 3-4 of ICL-NUIM fused with the ground-truth poses: the two clouds
+    overlap, and ICP between them converges to near identity."""
+    frames = _icl_frames()
+    a = fuse([(*f, None, 2) for f in frames[:2]], voxel=0.01)
+    b = fuse([(*f, None, 2) for f in frames[3:]], voxel=0.01)
+    result = _icp(a, b)
+    assert result.fitness > 0.8
+    T = result.transformation
+    assert np.linalg.norm(T[:3, 3]) < 0.01
+    assert np.degrees(np.arccos((np.trace(T[:3, :3]) - 1) / 2)) < 1.0
+
+
+@needs_data
+def test_external_icp_recovers_the_relative_pose():
+    frames = _icl_frames()
+    c0 = deproject(frames[0][0], frames[0][1], np.eye(4), stride=2)
+    c4 = deproject(frames[4][0], frames[4][1], np.eye(4), stride=2)
+    c0 = Cloud.from_open3d(c0.to_open3d().voxel_down_sample(0.01))
+    c4 = Cloud.from_open3d(c4.to_open3d().voxel_down_sample(0.01))
+    result = _icp(c4, c0, 0.05)
+    truth = np.linalg.inv(frames[0][2]) @ frames[4][2]  # camera 4 in camera 0
+    err = np.linalg.inv(truth) @ result.transformation
+    assert np.linalg.norm(err[:3, 3]) < 0.01
+    assert np.degrees(np.arccos(np.clip((np.trace(err[:3, :3]) - 1) / 2, -1, 1))) < 1.0
