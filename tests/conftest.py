@@ -24,3 +24,16 @@ def kitchen_name(request):
 def _asset_cache(tmp_path_factory, monkeypatch):
     """Generated meshes go to one cache per test session, not the user's home."""
     monkeypatch.setenv("DISHWASH_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+
+
+@pytest.fixture(scope="session")
+def bowl_demo(tmp_path_factory):
+    """A small synthetic wash_bowl demonstration (4 cameras, 96 x 72, 5 fps, realistic noise),
+    made once per test session."""
+    from dishwash.recording.synth import demo_scenario, synthesize_demo
+
+    scenario = demo_scenario(small("lab"), "wash_bowl", cameras=4, width=96, height=72,
+                             fps=5.0, noise="realistic", seed=3)
+    out = tmp_path_factory.mktemp("wash_bowl") / "rec"
+    synthesize_demo(scenario=scenario, task="wash_bowl", out=out)
+    return out

@@ -127,8 +127,9 @@ def _icl_frames():
 def _icp(source: Cloud, target: Cloud, threshold=0.03):
     s, t = source.to_open3d(), target.to_open3d()
     t.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05, max_nn=30))
-    return o3d.pipelines.registration.registration_icp(
-        s, t, threshold, np.eye(4), o3d.pipelines.registration.TransformationEstimationPointToPlane())
+    reg = o3d.pipelines.registration
+    return reg.registration_icp(s, t, threshold, np.eye(4),
+                                reg.TransformationEstimationPointToPlane())
 
 
 @needs_data

@@ -23,11 +23,6 @@ def _demo(tmp_path_factory, task, cameras=4, width=96, height=72, kitchen="lab")
     return out
 
 
-@pytest.fixture(scope="module")
-def bowl_demo(tmp_path_factory):
-    return _demo(tmp_path_factory, "wash_bowl")
-
-
 def _gt(root, name):
     return json.loads((root / "ground_truth" / name).read_text())
 
