@@ -1,0 +1,162 @@
+"""Object pose estimation (paper step e): ICP of each object's segmented cloud against its
+model cloud. A global alignment (FPFH features + RANSAC, Open3D) starts the first frame and
+restarts after tracking is lost; afterwards each frame starts from the last estimate. Every
+estimate carries ICP's fitness (the fraction of observed points with a model point within the
+threshold) and inlier RMSE.
+
+Symmetric objects (a bowl is symmetric about its z axis) have no defined angle about their
+axis: tracking keeps the one closest to the previous estimate, and scores (ADD-S) ignore it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import LeafSystem
+
+from dishwash.vision.fusion import Cloud
+
+REG = o3d.pipelines.registration
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    X_WO: RigidTransform
+    fitness: float
+    rmse: float
+    tracked: bool  # started from the previous estimate (False: a global alignment)
+
+    @property
+    def ok(self) -> bool:
+        return self.fitness >= MIN_FITNESS
+
+
+MIN_FITNESS = 0.6
+
+
+def _with_normals(pcd: o3d.geometry.PointCloud, radius: float) -> o3d.geometry.PointCloud:
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))
+    return pcd
+
+
+def _fpfh(pcd, voxel: float):
+    return REG.compute_fpfh_feature(
+        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+
+
+def global_alignment(model: Cloud, observed: Cloud, voxel: float = 0.005,
+                     seed: int = 0) -> np.ndarray:
+    """X_WO that roughly maps the model (in O) onto the observed points (in W): centroid
+    alignment refined by FPFH + RANSAC feature matching."""
+    o3d.utility.random.seed(seed)
+    src = _with_normals(model.to_open3d().voxel_down_sample(voxel), 2 * voxel)
+    dst = _with_normals(observed.to_open3d().voxel_down_sample(voxel), 2 * voxel)
+    result = REG.registration_ransac_based_on_feature_matching(
+        src, dst, _fpfh(src, voxel), _fpfh(dst, voxel), True, 1.5 * voxel,
+        REG.TransformationEstimationPointToPoint(False), 3,
+        [REG.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+         REG.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+        REG.RANSACConvergenceCriteria(50000, 0.999))
+    return np.asarray(result.transformation)
+
+
+def refine(model: Cloud, observed: Cloud, X_init: np.ndarray, threshold: float = 0.01,
+           voxel: float = 0.003) -> tuple[np.ndarray, float, float]:
+    """Point-to-plane ICP of the observed points onto the model. Returns (X_WO, fitness,
+    rmse), fitness being the fraction of observed points matched."""
+    model_pcd = _with_normals(model.to_open3d().voxel_down_sample(voxel), 3 * voxel)
+    obs = observed.to_open3d().voxel_down_sample(voxel)
+    # Register the observation (source, in W) onto the model (target, in O): X_OW.
+    result = REG.registration_icp(
+        obs, model_pcd, threshold, np.linalg.inv(X_init),
+        REG.TransformationEstimationPointToPlane(),
+        REG.ICPConvergenceCriteria(max_iteration=60))
+    X_WO = np.linalg.inv(np.asarray(result.transformation))
+    return X_WO, float(result.fitness), float(result.inlier_rmse)
+
+
+def _angle(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    return float(np.arccos(np.clip((np.trace(R_a.T @ R_b) - 1) / 2, -1, 1)))
+
+
+def estimate_pose(model: Cloud, observed: Cloud, previous: PoseEstimate | None = None,
+                  voxel: float = 0.005, threshold: float = 0.01, seed: int = 0,
+                  prior: RigidTransform | None = None) -> PoseEstimate:
+    """One frame: track from `previous` when it was good; otherwise try a global alignment
+    and the prior orientation (the last pose, or the model's own frame: models are built in
+    world-aligned axes) placed on the observed centroid, and keep the best fit (thin, nearly
+    symmetric objects such as a fork fit flipped almost as well: the prior breaks the tie).
+    Raises ValueError if there is nothing to align."""
+    if len(observed) < 20:
+        raise ValueError(f"too few observed points ({len(observed)}) to estimate a pose")
+    tracked = previous is not None and previous.ok
+    if tracked:
+        starts = [previous.X_WO.GetAsMatrix4()]
+    else:
+        R0 = (prior or (previous.X_WO if previous else RigidTransform())).rotation().matrix()
+        centred = np.eye(4)
+        centred[:3, :3] = R0
+        centred[:3, 3] = observed.points.mean(axis=0) - R0 @ model.points.mean(axis=0)
+        starts = [centred, global_alignment(model, observed, voxel, seed)]
+    best = None
+    for X0 in starts:
+        X, _, _ = refine(model, observed, X0, 3 * threshold, voxel)
+        X, fitness, rmse = refine(model, observed, X, threshold, voxel / 2)
+        score = fitness - 0.02 * _angle(X[:3, :3], starts[0][:3, :3])
+        if best is None or score > best[0]:
+            best = (score, X, fitness, rmse)
+    _, X, fitness, rmse = best
+    if tracked and fitness < MIN_FITNESS:  # lost: start again from scratch
+        return estimate_pose(model, observed, None, voxel, threshold, seed, previous.X_WO)
+    return PoseEstimate(RigidTransform(X), fitness, rmse, tracked)
+
+
+def add_s(model_points: np.ndarray, X_est: RigidTransform, X_true: RigidTransform) -> float:
+    """ADD-S: mean distance from each estimated model point to the closest true one (m)."""
+    from scipy.spatial import cKDTree
+
+    est = X_est.multiply(model_points.T).T
+    true = X_true.multiply(model_points.T).T
+    d, _ = cKDTree(true).query(est)
+    return float(d.mean())
+
+
+class IcpPoseEstimator(LeafSystem):
+    """Poses of the objects from their segmented clouds, one ICP per object per update.
+
+    .. pydrake_system::
+
+        name: IcpPoseEstimator
+        input_ports:
+        - object_clouds
+        output_ports:
+        - poses
+
+    `object_clouds` is {object: Cloud in W}; `poses` is {object: PoseEstimate} (X_WO in the
+    world frame), held in abstract state and updated every `period` seconds.
+    """
+
+    def __init__(self, models: dict[str, Cloud], period: float, voxel: float = 0.005,
+                 threshold: float = 0.01):
+        super().__init__()
+        self._models, self._voxel, self._threshold = models, voxel, threshold
+        self._clouds = self.DeclareAbstractInputPort("object_clouds", AbstractValue.Make({}))
+        self._state = self.DeclareAbstractState(AbstractValue.Make({}))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
+        self.DeclareStateOutputPort("poses", self._state)
+
+    def _update(self, context, state) -> None:
+        clouds = self._clouds.Eval(context)
+        old = context.get_abstract_state(self._state).get_value()
+        new = dict(old)
+        for name, model in self._models.items():
+            cloud = clouds.get(name)
+            if cloud is None or len(cloud) < 20:
+                continue  # unseen this frame: keep the last estimate
+            new[name] = estimate_pose(model, cloud, old.get(name), self._voxel,
+                                      self._threshold)
+        state.get_mutable_abstract_state(self._state).set_value(new)
