@@ -1,0 +1,94 @@
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+from pydrake.geometry import SceneGraph
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import MultibodyPlant
+
+from dishwash.vision.fusion import Cloud, deproject
+from dishwash.vision.models import convex_parts, poisson_mesh, remove_outliers, write_model
+from dishwash.world.dishes import DISHES, profile_mesh
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "open3d-rgbd"
+
+
+def _sphere_cloud(n=3000, r=0.05, seed=0):
+    pts, _ = trimesh.sample.sample_surface(trimesh.creation.icosphere(3, r), n, seed=seed)
+    return Cloud(np.asarray(pts), np.ones((n, 3)))
+
+
+def test_outlier_removal():
+    cloud = _sphere_cloud()
+    rng = np.random.default_rng(0)
+    noisy = Cloud.concatenate([cloud, Cloud(rng.uniform(-0.5, 0.5, (40, 3)), np.ones((40, 3)))])
+    kept = remove_outliers(noisy)
+    assert len(kept) >= 0.95 * len(cloud)
+    assert np.linalg.norm(kept.points, axis=1).max() < 0.06  # the strays are gone
+
+
+def test_poisson_reconstructs_a_sphere():
+    mesh = poisson_mesh(_sphere_cloud())
+    r = np.linalg.norm(mesh.vertices, axis=1)
+    assert np.percentile(np.abs(r - 0.05), 95) < 0.001
+    with pytest.raises(ValueError, match="too few points"):
+        poisson_mesh(Cloud(np.zeros((10, 3)), np.zeros((10, 3))))
+
+
+@pytest.fixture(scope="module")
+def bowl_parts():
+    mesh = profile_mesh(DISHES["blue_bowl"])
+    return mesh, convex_parts(mesh)
+
+
+def test_convex_decomposition_of_a_bowl(bowl_parts):
+    mesh, parts = bowl_parts
+    assert 3 <= len(parts) <= 24  # a bowl is not convex: more than one part
+    for p in parts:
+        assert p.is_convex or p.convex_hull.volume >= p.volume * 0.99
+    lo = np.min([p.bounds[0] for p in parts], axis=0)
+    hi = np.max([p.bounds[1] for p in parts], axis=0)
+    np.testing.assert_allclose(lo, mesh.bounds[0], atol=0.005)
+    np.testing.assert_allclose(hi, mesh.bounds[1], atol=0.005)
+    # the parts leave the bowl's inside empty (it can hold something)
+    inside = np.array([[0, 0, 0.03]])
+    assert not any(p.convex_hull.contains(inside)[0] for p in parts)
+
+
+def test_written_model_loads_in_drake_as_collision_geometry(tmp_path, bowl_parts):
+    mesh, parts = bowl_parts
+    files = write_model("bowl", mesh, parts, tmp_path / "models")
+    plant = MultibodyPlant(0.0)
+    scene_graph = SceneGraph()
+    plant.RegisterAsSourceForSceneGraph(scene_graph)
+    Parser(plant).AddModels(str(files.sdf))
+    plant.Finalize()
+    body = plant.GetBodyByName("bowl")
+    assert len(plant.GetCollisionGeometriesForBody(body)) == len(parts)
+    assert len(plant.GetVisualGeometriesForBody(body)) == 1
+
+
+needs_data = pytest.mark.skipif(not (DATA / "tum").is_dir(),
+                                reason=f"{DATA / 'tum'} is absent (shared test data)")
+
+
+@needs_data
+def test_outliers_and_poisson_on_a_real_kinect_frame():
+    depth = cv2.imread(str(DATA / "tum" / "depth.png"), cv2.IMREAD_UNCHANGED) / 5000.0
+    K = np.array([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]])
+    cloud = deproject(depth.astype(np.float32), K, np.eye(4), stride=4, max_depth=2.5)
+    cloud = Cloud.from_open3d(cloud.to_open3d().voxel_down_sample(0.01))
+    kept = remove_outliers(cloud)
+    assert 0.8 * len(cloud) < len(kept) < len(cloud)  # real noise: some strays
+    mesh = poisson_mesh(kept, depth=7, normal_radius=0.05, camera_side=np.zeros(3))
+    assert len(mesh.faces) > 1000
+    # the surface passes through the measured points
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices, o3d.core.float32),
+                        o3d.core.Tensor(mesh.faces, o3d.core.uint32))
+    d = scene.compute_distance(o3d.core.Tensor(kept.points[::20], o3d.core.float32)).numpy()
+    assert np.median(d) < 0.01
