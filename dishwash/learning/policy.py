@@ -20,10 +20,11 @@ into place, so a failed run leaves no half-written policy.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import tempfile
 from pathlib import Path
+
+from dishwash.fileio import publish_dir
 
 SCHEMA = "dishwash-policy"
 VERSION = 1
@@ -114,10 +115,7 @@ class PolicyWriter:
         policy = {"schema": SCHEMA, "version": VERSION, **policy}
         validate(policy, self.root, str(self.out / "policy.json"))
         (self.root / "policy.json").write_text(json.dumps(policy, indent=1))
-        if self.out.exists():
-            shutil.rmtree(self.out)
-        os.replace(self.root, self.out)
-        return self.out
+        return publish_dir(self.root, self.out)
 
     def __enter__(self):
         return self

@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dishwash.fileio import publish_file
 from dishwash.recording.reader import Recording
 from dishwash.world.views import tile
 
@@ -40,7 +41,7 @@ def write_preview(recording: Recording, out: Path, *, max_width: int = 1920,
             if progress:
                 progress(frame.index + 1, n)
         writer.release()
-        os.replace(tmp, out)
+        publish_file(Path(tmp), out)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)

@@ -4,7 +4,6 @@ when complete, so an interrupted write leaves nothing half-written under the tar
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
@@ -13,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dishwash.fileio import publish_dir
 from dishwash.recording.format import CameraInfo, RecordingMeta
 
 
@@ -80,10 +80,7 @@ class RecordingWriter:
         write_json(self._tmp / "calibration.json",
                    {"cameras": [c.to_json() for c in (calibration or self._cameras)]})
         write_json(self._tmp / "meta.json", meta.to_json())
-        if self._out.exists():
-            shutil.rmtree(self._out)
-        os.replace(self._tmp, self._out)
-        return self._out
+        return publish_dir(self._tmp, self._out)
 
     def abort(self) -> None:
         for f in self._pending:

@@ -7,8 +7,6 @@ whose collision geometry is those parts (`drake:declare_convex`).
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +15,7 @@ import numpy as np
 import open3d as o3d  # must be imported before coacd (std::bad_cast otherwise)
 import trimesh
 
+from dishwash.fileio import atomic_write
 from dishwash.vision.fusion import Cloud
 
 
@@ -67,23 +66,16 @@ class ModelFiles:
     parts: list[Path]
 
 
-def _write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def write_model(name: str, mesh: trimesh.Trimesh, parts: list[trimesh.Trimesh], out: Path,
                 mass: float = 0.3, static: bool = False) -> ModelFiles:
     """OBJ files and an SDF (model `name`, one link) in `out`; collision = the convex parts."""
     out.mkdir(parents=True, exist_ok=True)
     visual = out / f"{name}.obj"
-    _write(visual, trimesh.exchange.obj.export_obj(mesh, include_normals=True))
+    atomic_write(visual, trimesh.exchange.obj.export_obj(mesh, include_normals=True))
     part_paths = []
     for i, part in enumerate(parts):
         p = out / f"{name}_part{i:02d}.obj"
-        _write(p, trimesh.exchange.obj.export_obj(part))
+        atomic_write(p, trimesh.exchange.obj.export_obj(part))
         part_paths.append(p)
     collisions = "".join(
         f'<collision name="part{i}"><geometry><mesh><uri>{p.name}</uri>'
@@ -93,7 +85,7 @@ def write_model(name: str, mesh: trimesh.Trimesh, parts: list[trimesh.Trimesh], 
         f"<inertial><mass>{mass}</mass><inertia><ixx>1e-3</ixx><iyy>1e-3</iyy><izz>1e-3</izz>"
         "<ixy>0</ixy><ixz>0</ixz><iyz>0</iyz></inertia></inertial>")
     sdf = out / f"{name}.sdf"
-    _write(sdf, f"""<?xml version="1.0"?>
+    atomic_write(sdf, f"""<?xml version="1.0"?>
 <sdf version="1.9" xmlns:drake="http://drake.mit.edu">
 <model name="{name}"><static>{str(static).lower()}</static>
   <link name="{name}">{inertia}

@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import trimesh
+
+from dishwash.fileio import atomic_write
 
 
 def cache_dir() -> Path:
@@ -40,13 +41,6 @@ def _obj_text(vertices, faces, uv, mtl_name: str | None) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
 def write_mesh(
     stem: str,
     vertices: np.ndarray,
@@ -70,11 +64,11 @@ def write_mesh(
         ok, png = cv2.imencode(".png", cv2.cvtColor(texture, cv2.COLOR_RGB2BGR))
         if not ok:
             raise ValueError(f"{stem}: cannot encode its texture")
-        _atomic_write(cache_dir() / f"{name}.png", png.tobytes())
+        atomic_write(cache_dir() / f"{name}.png", png.tobytes())
         mtl = f"newmtl {name}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd {name}.png\n"
-        _atomic_write(cache_dir() / f"{name}.mtl", mtl.encode())
+        atomic_write(cache_dir() / f"{name}.mtl", mtl.encode())
     text = _obj_text(vertices, faces, uv, name if texture is not None else None)
-    _atomic_write(obj, text.encode())
+    atomic_write(obj, text.encode())
     return obj
 
 
