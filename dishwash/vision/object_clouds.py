@@ -1,0 +1,126 @@
+"""Per-object clouds: each camera's masked depth deprojected and fused, one cloud per prompt.
+
+Objects whose prompts name the same colour (the paper's blue lever and a blue bowl) get the
+same 2D mask; they are told apart in 3D: the shared cloud is cut into Euclidean clusters and
+each object takes the cluster nearest where it was last seen.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
+from pydrake.systems.sensors import ImageDepth32F
+from scipy.cluster.hierarchy import fcluster, linkage
+
+from dishwash.recording.format import CameraInfo
+from dishwash.vision.fusion import Cloud, Workspace, depth_image_to_metres, fuse
+
+CLUSTER_GAP = 0.03  # m between points of different clusters
+
+
+def clusters(cloud: Cloud, gap: float = CLUSTER_GAP, max_points: int = 3000) -> list[Cloud]:
+    """Single-linkage clusters of a cloud (largest first), on a subsample if it is big."""
+    if len(cloud) == 0:
+        return []
+    idx = np.arange(len(cloud))
+    if len(cloud) > max_points:
+        idx = np.random.default_rng(0).choice(len(cloud), max_points, replace=False)
+    labels = fcluster(linkage(cloud.points[idx], "single"), gap, "distance") \
+        if len(idx) > 1 else np.ones(1, int)
+    from scipy.spatial import cKDTree
+
+    _, nearest = cKDTree(cloud.points[idx]).query(cloud.points)
+    full = labels[nearest]
+    out = [Cloud(cloud.points[full == k], cloud.colors[full == k]) for k in np.unique(full)]
+    return sorted(out, key=len, reverse=True)
+
+
+def split_shared(cloud: Cloud, names: list[str], last: dict[str, np.ndarray]) -> dict[str, Cloud]:
+    """Gives each of `names` the cluster nearest its last position (a greedy match)."""
+    parts = clusters(cloud)
+    out = {n: Cloud() for n in names}
+    free = list(range(len(parts)))
+    for name in sorted(names, key=lambda n: n not in last):  # the ones with a past first
+        if not free:
+            break
+        if name in last:
+            k = min(free, key=lambda j: np.linalg.norm(parts[j].points.mean(axis=0) - last[name]))
+        else:
+            k = free[0]  # the largest left
+        out[name] = parts[k]
+        free.remove(k)
+    return out
+
+
+def object_clouds(depths: dict[str, np.ndarray], cameras: list[CameraInfo],
+                  masks: dict[str, dict[str, np.ndarray]], colors: dict[str, str],
+                  last: dict[str, np.ndarray], workspace: Workspace, voxel: float = 0.004,
+                  stride: int = 1) -> dict[str, Cloud]:
+    """{object: Cloud in W}; `colors` maps each object to its mask's key (its colour word),
+    so objects sharing one are split in 3D."""
+    by_key: dict[str, list[str]] = {}
+    for obj, key in colors.items():
+        by_key.setdefault(key, []).append(obj)
+    out = {}
+    for objs in by_key.values():
+        views = [(depths[c.name], c.K, c.X_WC, None, masks[c.name][objs[0]], stride)
+                 for c in cameras]
+        cloud = fuse(views, workspace, voxel)
+        if len(objs) == 1:
+            out[objs[0]] = cloud
+        else:
+            out.update(split_shared(cloud, objs, last))
+    return out
+
+
+class ObjectClouds(LeafSystem):
+    """Per-object clouds from the depth images and the segmenter's masks.
+
+    .. pydrake_system::
+
+        name: ObjectClouds
+        input_ports:
+        - camera0.depth_image
+        - ...
+        - masks
+        output_ports:
+        - object_clouds
+
+    Keeps each object's last centroid (abstract state, updated every `period`) to split
+    objects that share a colour. `static` clouds (the environment) are passed through.
+    """
+
+    def __init__(self, cameras: list[CameraInfo], colors: dict[str, str], period: float,
+                 workspace: Workspace | None = None, voxel: float = 0.004, stride: int = 1,
+                 initial: dict[str, np.ndarray] | None = None,
+                 static: dict[str, Cloud] | None = None):
+        super().__init__()
+        self._static = dict(static or {})  # e.g. the environment, passed through
+        self._cameras, self._colors = cameras, colors
+        self._workspace, self._voxel, self._stride = workspace or Workspace(), voxel, stride
+        self._depth = {c.name: self.DeclareAbstractInputPort(
+            f"{c.name}.depth_image", AbstractValue.Make(ImageDepth32F())) for c in cameras}
+        self._masks = self.DeclareAbstractInputPort("masks", AbstractValue.Make({}))
+        self._last = self.DeclareAbstractState(AbstractValue.Make(dict(initial or {})))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
+        self.DeclareAbstractOutputPort("object_clouds", lambda: AbstractValue.Make({}),
+                                       self._calc)
+
+    def _clouds(self, context) -> dict[str, Cloud]:
+        depths = {c.name: depth_image_to_metres(self._depth[c.name].Eval(context))
+                  for c in self._cameras}
+        masks = self._masks.Eval(context)
+        last = context.get_abstract_state(self._last).get_value()
+        return object_clouds(depths, self._cameras, masks, self._colors, last,
+                             self._workspace, self._voxel, self._stride)
+
+    def _calc(self, context, output) -> None:
+        output.set_value({**self._static, **self._clouds(context)})
+
+    def _update(self, context, state) -> None:
+        last = dict(context.get_abstract_state(self._last).get_value())
+        for name, cloud in self.get_output_port().Eval(context).items():
+            if name not in self._static and len(cloud) >= 20:
+                last[name] = cloud.points.mean(axis=0)
+        state.get_mutable_abstract_state(self._last).set_value(last)
