@@ -34,6 +34,16 @@ def atomic_write(path: Path, data: bytes | str) -> Path:
     return path
 
 
+def staging_dir(out: Path, overwrite: bool = False) -> Path:
+    """A new temporary folder beside `out` to fill and then `publish_dir`; refuses an
+    existing `out` unless `overwrite`."""
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out}: already exists")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+
+
 def publish_file(tmp: Path, out: Path) -> Path:
     os.chmod(tmp, 0o666 & ~_umask())
     os.replace(tmp, out)

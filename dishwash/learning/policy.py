@@ -21,10 +21,9 @@ from __future__ import annotations
 
 import json
 import shutil
-import tempfile
 from pathlib import Path
 
-from dishwash.fileio import publish_dir
+from dishwash.fileio import publish_dir, staging_dir
 
 SCHEMA = "dishwash-policy"
 VERSION = 1
@@ -105,11 +104,7 @@ class PolicyWriter:
 
     def __init__(self, out, overwrite: bool = False):
         self.out = Path(out)
-        if self.out.exists() and not overwrite:
-            raise FileExistsError(f"{self.out}: already exists")
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        self.root = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.partial-",
-                                          dir=self.out.parent))
+        self.root = staging_dir(self.out, overwrite)
 
     def commit(self, policy: dict) -> Path:
         policy = {"schema": SCHEMA, "version": VERSION, **policy}

@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import json
 import shutil
-import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from dishwash.fileio import publish_dir
+from dishwash.fileio import publish_dir, staging_dir
 from dishwash.recording.format import CameraInfo, RecordingMeta
 
 
@@ -34,11 +33,7 @@ class RecordingWriter:
 
     def __init__(self, out: Path, cameras: list[CameraInfo], overwrite: bool = False):
         self._out = Path(out)
-        if self._out.exists() and not overwrite:
-            raise FileExistsError(f"{self._out}: already exists")
-        self._out.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = Path(tempfile.mkdtemp(prefix=f".{self._out.name}.partial-",
-                                          dir=self._out.parent))
+        self._tmp = staging_dir(self._out, overwrite)
         self._cameras = cameras
         self._count = 0
         self._pool = ThreadPoolExecutor(max_workers=2)
