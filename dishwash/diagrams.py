@@ -8,6 +8,7 @@ import subprocess
 from pathlib import Path
 
 from dishwash.config import load_scenario
+from dishwash.world.demo_scene import DemoScene
 from dishwash.world.station import make_sim_station
 
 log = logging.getLogger(__name__)
@@ -18,9 +19,11 @@ def write_diagrams(out_dir: Path = DIAGRAMS_DIR) -> list[Path]:
     """Writes `<name>.dot` for each top-level Diagram (and `<name>.svg` where GraphViz's `dot`
     is installed). Returns the files written."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    station = make_sim_station(scenario=load_scenario("lab"))
+    scenario = load_scenario("lab")
+    diagrams = {"sim_station": make_sim_station(scenario=scenario),
+                "demo_scene": DemoScene(scenario)}
     written = []
-    for name, diagram in {"sim_station": station}.items():
+    for name, diagram in diagrams.items():
         dot = out_dir / f"{name}.dot"
         dot.write_text(diagram.GetGraphvizString(max_depth=1))
         written.append(dot)

@@ -35,6 +35,7 @@ def test_diagrams(tmp_path):
     assert main(["diagrams", "--out", str(tmp_path)]) == 0
     dot = (tmp_path / "sim_station.dot").read_text()
     assert "plant" in dot and "fr3.position" in dot
+    assert "camera0.rgb_image" in (tmp_path / "demo_scene.dot").read_text()
 
 
 def test_console_script_entry_point():
