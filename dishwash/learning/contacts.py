@@ -48,10 +48,21 @@ def changes(states: np.ndarray) -> int:
     return int(np.count_nonzero(np.diff(states.astype(np.int8))))
 
 
-def classify(distances: np.ndarray, make: float = MAKE, brk: float = BREAK) -> np.ndarray:
+def classify(distances: np.ndarray, make: float = MAKE, brk: float = BREAK,
+             max_gap: int = 15) -> np.ndarray:
     """Hysteresis forward and in reverse; the one with fewer contact changes (forward on a
-    tie). Unknown distances (NaN: not seen) hold the previous state."""
-    d = np.where(np.isnan(distances), (make + brk) / 2, distances)
+    tie). Unknown distances (NaN: not seen) hold the previous state for up to `max_gap`
+    samples (a short occlusion); longer gaps count as apart."""
+    d = np.asarray(distances, float).copy()
+    unknown = np.isnan(d)
+    run = 0
+    for i in range(len(d)):
+        run = run + 1 if unknown[i] else 0
+        d[i] = ((make + brk) / 2 if run <= max_gap else np.inf) if unknown[i] else d[i]
+    if max_gap < len(d):  # a long gap at the start is apart too (seen from the reverse)
+        lead = int(np.argmax(~unknown)) if (~unknown).any() else len(d)
+        if lead > max_gap:
+            d[:lead] = np.inf
     forward = hysteresis(d, make, brk)
     reverse = hysteresis(d[::-1], make, brk)[::-1]
     return reverse if changes(reverse) < changes(forward) else forward

@@ -51,9 +51,16 @@ def poisson_mesh(cloud: Cloud, depth: int = 8, density_quantile: float = 0.02,
 
 
 def convex_parts(mesh: trimesh.Trimesh, threshold: float = 0.08, max_parts: int = 24,
-                 seed: int = 0) -> list[trimesh.Trimesh]:
-    """CoACD's approximate convex decomposition."""
+                 seed: int = 0, max_faces: int = 4000) -> list[trimesh.Trimesh]:
+    """CoACD's approximate convex decomposition, of the mesh decimated (Open3D quadric
+    decimation) to at most `max_faces` triangles: CoACD's time grows fast with the size of
+    its input, and a room-sized Poisson mesh has far more triangles than collision needs."""
     coacd.set_log_level("error")
+    if len(mesh.faces) > max_faces:
+        o3m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),
+                                        o3d.utility.Vector3iVector(mesh.faces))
+        o3m = o3m.simplify_quadric_decimation(max_faces)
+        mesh = trimesh.Trimesh(np.asarray(o3m.vertices), np.asarray(o3m.triangles))
     parts = coacd.run_coacd(coacd.Mesh(mesh.vertices, mesh.faces), threshold=threshold,
                             max_convex_hull=max_parts, seed=seed, preprocess_mode="auto")
     return [trimesh.Trimesh(v, f, process=True) for v, f in parts]

@@ -68,10 +68,17 @@ def object_clouds(depths: dict[str, np.ndarray], cameras: list[CameraInfo],
                  for c in cameras]
         cloud = fuse(views, workspace, voxel)
         if len(objs) == 1:
-            out[objs[0]] = cloud
+            out[objs[0]] = largest_cluster(cloud)
         else:
             out.update(split_shared(cloud, objs, last))
     return out
+
+
+def largest_cluster(cloud: Cloud) -> Cloud:
+    """One object per prompt (the paper's assumption): its biggest cluster; a segmenter's
+    false positives elsewhere in the scene fall away."""
+    parts = clusters(cloud)
+    return parts[0] if parts else cloud
 
 
 class ObjectClouds(LeafSystem):

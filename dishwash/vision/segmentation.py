@@ -104,7 +104,7 @@ class OracleErrors:
 
 ORACLE_ERRORS = {
     "clean": OracleErrors(),
-    "realistic": OracleErrors(boundary_px=2, missed=0.03, spurious=0.0005, lost_frame=0.02),
+    "realistic": OracleErrors(boundary_px=2, missed=0.03, spurious=0.00003, lost_frame=0.02),
 }
 
 
