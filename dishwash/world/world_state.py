@@ -71,7 +71,6 @@ class WorldStateReporter(LeafSystem):
                  dish_names: list[str]):
         super().__init__()
         self._plant = plant
-        self._plant_context = plant.CreateDefaultContext()
         self._fr3, self._hand = fr3, hand
         self._dishes = {n: int(plant.GetBodyByName(n).index()) for n in dish_names}
         self._lever = plant.GetJointByName("lever_joint")
@@ -90,18 +89,19 @@ class WorldStateReporter(LeafSystem):
             "world_state", lambda: AbstractValue.Make(WorldState()), self._calc)
 
     def _calc(self, context, output) -> None:
-        plant, pc = self._plant, self._plant_context
-        plant.SetPositionsAndVelocities(pc, self._state_port.Eval(context))
+        plant = self._plant
+        x = self._state_port.Eval(context)
+        q, v = x[:plant.num_positions()], x[plant.num_positions():]
         poses = self._poses_port.Eval(context)
         velocities = self._vel_port.Eval(context)
         wash = self._wash_port.Eval(context)
-        q_hand = plant.GetPositions(pc, self._hand)
+        q_hand = plant.GetPositionsFromArray(self._hand, q)
         output.set_value(WorldState(
             time=context.get_time(),
-            q_fr3=plant.GetPositions(pc, self._fr3),
-            v_fr3=plant.GetVelocities(pc, self._fr3),
+            q_fr3=plant.GetPositionsFromArray(self._fr3, q),
+            v_fr3=plant.GetVelocitiesFromArray(self._fr3, v),
             hand_opening=float(q_hand.sum()),
-            lever_angle=float(self._lever.get_angle(pc)),
+            lever_angle=float(q[self._lever.position_start()]),
             water_on=bool(self._water_port.Eval(context)[0] > 0.5),
             X_WO={n: poses[i] for n, i in self._dishes.items()},
             speed={n: float(np.linalg.norm(velocities[i].translational()))
