@@ -3,17 +3,25 @@
 `dishwash bench station` starts `--runs` fresh processes; each builds the station, simulates
 the robot moving (no image rendered) and then renders all cameras, and reports
 sim-seconds per wall-second and camera frames rendered per second.
+
+`dishwash bench learn REC` times `--runs` whole `dishwash learn` processes on a recording
+and reports the median against the demonstration's length (processing time / demo
+duration); one more run in this process under cProfile splits the time by stage.
 """
 
 from __future__ import annotations
 
+import cProfile
 import json
 import os
 import platform
+import pstats
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 from pydrake.systems.analysis import Simulator
@@ -84,9 +92,93 @@ def bench_station(*, scenario_name: str = "lab", runs: int = 3, sim_seconds: flo
         results.append(json.loads(out.stdout.strip().splitlines()[-1]))
     return {
         "runs": runs,
-        "machine": f"{os.cpu_count()} cores, {platform.processor() or platform.machine()}",
+        "machine": _machine(),
         "realtime_rate_median": statistics.median(r["realtime_rate"] for r in results),
         "camera_frames_per_s_median": statistics.median(r["camera_frames_per_s"]
                                                          for r in results),
         "per_run": results,
     }
+
+
+def _machine() -> str:
+    return f"{os.cpu_count()} cores, {platform.processor() or platform.machine()}"
+
+
+# Stage -> the functions whose cumulative time is that stage's (none calls another's).
+STAGES = {
+    "read frames (PNG decode)": [("reader.py", "read_rgb"), ("reader.py", "read_depth")],
+    "segmentation": [("segmentation.py", "segment")],
+    "object clouds (deproject, fuse, cluster)": [("object_clouds.py", "object_clouds")],
+    "scene cloud + models": [("fusion.py", "fuse"), ("models.py", "object_model"),
+                             ("models.py", "environment_model")],
+    "pose estimation (ICP)": [("pose.py", "estimate_pose")],
+    "contacts + primitives": [("contacts.py", "pair_distance"), ("contacts.py", "classify"),
+                              ("primitives.py", "sequence"), ("primitives.py", "hand_speed")],
+    "meshes (Poisson + CoACD, in the worker)": [],
+}
+
+
+def _stage_seconds(stats: pstats.Stats) -> dict[str, float]:
+    """Each stage's cumulative time, counting only calls from outside every stage (`fuse`
+    called by `object_clouds` is not the scene cloud's)."""
+    staged = [f for funcs in STAGES.values() for f in funcs]
+
+    def is_staged(func) -> bool:
+        return any(func[0].endswith(f) and func[2] == n for f, n in staged)
+
+    out = {}
+    for stage, funcs in STAGES.items():
+        total = 0.0
+        for func, (_, _, _, cum, callers) in stats.stats.items():
+            if any(func[0].endswith(f) and func[2] == n for f, n in funcs):
+                total += sum(c[3] for k, c in callers.items() if not is_staged(k)) \
+                    if callers else cum
+        out[stage] = total
+    return out
+
+
+def learn_once(*, recording: str, segmenter: str, frame_step: int) -> dict:
+    """One `dishwash learn` in a fresh process: its wall time and its own stage times."""
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        out = subprocess.run(
+            [sys.executable, "-m", "dishwash.cli", "learn", recording, "--out",
+             str(Path(tmp) / "policy"), "--segmenter", segmenter, "--frame-step",
+             str(frame_step), "--json"], check=True, capture_output=True, text=True)
+        wall = time.perf_counter() - start
+    return {"wall_s": wall, **json.loads(out.stdout.strip().splitlines()[-1])}
+
+
+def bench_learn(*, recording: str, runs: int = 3, segmenter: str = "color",
+                frame_step: int = 1, profile: bool = True) -> dict:
+    """Median whole-process learning time over `runs` processes, and the ratio to the
+    demonstration's duration; with `profile`, the time per stage from one profiled run."""
+    from dishwash.learning.pipeline import learn
+    from dishwash.recording.reader import open_recording
+
+    rec = open_recording(recording)
+    duration = rec.meta.frame_count / rec.meta.fps
+    results = [learn_once(recording=recording, segmenter=segmenter, frame_step=frame_step)
+               for _ in range(runs)]
+    wall = statistics.median(r["wall_s"] for r in results)
+    report = {
+        "recording": str(rec.root), "machine": _machine(), "runs": runs,
+        "cameras": len(rec.cameras), "resolution": [rec.cameras[0].width, rec.cameras[0].height],
+        "fps": rec.meta.fps, "frames": rec.meta.frame_count, "frame_step": frame_step,
+        "segmenter": segmenter, "demo_duration_s": duration, "learn_wall_s_median": wall,
+        "ratio": wall / duration, "per_run": results,
+    }
+    if profile:
+        with tempfile.TemporaryDirectory() as tmp:
+            profiler = cProfile.Profile()
+            start = time.perf_counter()
+            learned = profiler.runcall(learn, recording=recording, out=Path(tmp) / "policy",
+                                       segmenter=segmenter, frame_step=frame_step)
+            total = time.perf_counter() - start
+        stages = _stage_seconds(pstats.Stats(profiler))
+        stages["meshes (Poisson + CoACD, in the worker)"] = learned.seconds["meshes_worker"]
+        stages["other (Drake, Python)"] = total - sum(
+            v for k, v in stages.items() if "worker" not in k)
+        report["profiled_total_s"] = total
+        report["stages_s"] = stages
+    return report

@@ -109,6 +109,22 @@ def _preview(args) -> dict:
     return {"out": str(out), "frames": recording.meta.frame_count}
 
 
+def _learn(args) -> dict:
+    from dishwash.learning.pipeline import learn
+
+    learned = learn(recording=args.recording, out=Path(args.out), segmenter=args.segmenter,
+                    gsam_weights=args.gsam_weights, frame_step=args.frame_step,
+                    overwrite=args.overwrite, progress=Progress("learning", args.progress))
+    return learned.summary()
+
+
+def _score_learning(args) -> dict:
+    from dishwash.learning.scoring import score_learning
+
+    plot = Path(args.plot) if args.plot else Path(args.policy) / "timeline.png"
+    return score_learning(policy_path=args.policy, recording=args.recording, plot=plot)
+
+
 def _summary(command: str, result: dict) -> str:
     if command == "scene":
         return f"wrote {result['out']}: {len(result['cameras'])} views of the {result['kitchen']}"
@@ -125,8 +141,31 @@ def _summary(command: str, result: dict) -> str:
                 f"prompts: {result['prompts']}{checked}")
     if command == "preview":
         return f"wrote {result['out']} ({result['frames']} frames)"
+    if command == "learn":
+        fit = ", ".join(f"{o} {f:.2f}" for o, f in result["pose_fitness"].items())
+        stages = ", ".join(f"{k} {v:.1f} s" for k, v in result["seconds"].items())
+        return (f"wrote {result['policy']}: {len(result['primitives'])} primitives\n  "
+                + "\n  ".join(result["primitives"])
+                + f"\npose fitness (median): {fit}\ntime: {stages}")
+    if command == "score-learning":
+        def fmt(key, unit, scale=1.0):
+            v = result[key]
+            return "n/a" if v is None else f"{v * scale:.1f} {unit}"
+        return (f"sequence match: {result['sequence_match']} ({result['primitives_found']} "
+                f"found, {result['primitives_true']} true); boundary error "
+                f"{fmt('boundary_error_s', 's', 1)}; ADD-S median "
+                f"{fmt('pose_add_s_median_m', 'mm', 1e3)}, p95 "
+                f"{fmt('pose_add_s_p95_m', 'mm', 1e3)}; contact location error "
+                f"{fmt('contact_location_error_m', 'mm', 1e3)}; plot {result.get('plot')}")
     if command == "diagrams":
         return f"wrote {len(result['written'])} files: " + ", ".join(result["written"])
+    if "learn_wall_s_median" in result:
+        stages = "".join(f"\n  {k}: {v:.1f} s" for k, v in result.get("stages_s", {}).items())
+        return (f"learning {result['frames']} frames x {result['cameras']} cameras "
+                f"{result['resolution'][0]}x{result['resolution'][1]} "
+                f"({result['demo_duration_s']:.1f} s of demonstration): "
+                f"{result['learn_wall_s_median']:.1f} s, ratio {result['ratio']:.2f} (median of "
+                f"{result['runs']} processes, {result['machine']}){stages}")
     if "realtime_rate_median" in result:
         return (f"station: {result['realtime_rate_median']:.2f}x real time (robot moving, no "
                 f"rendering), {result['camera_frames_per_s_median']:.1f} camera frames/s "
@@ -169,6 +208,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--progress", action="store_true")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_preview)
+    p = sub.add_parser("learn", help="learn a policy from a recorded demonstration")
+    p.add_argument("recording")
+    p.add_argument("--out", required=True, help="the policy directory to write")
+    p.add_argument("--segmenter", choices=["color", "label", "gsam"], default="color",
+                   help="label: the simulator's label oracle (marked as such in the policy)")
+    p.add_argument("--gsam-weights", default=None,
+                   help="Grounded-SAM weights directory (for --segmenter gsam)")
+    p.add_argument("--frame-step", type=int, default=1, help="use every n-th frame")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--progress", action="store_true", help="a progress bar even when piped")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_learn)
+    p = sub.add_parser("score-learning",
+                       help="score a learned policy against a synthetic recording's truth")
+    p.add_argument("policy")
+    p.add_argument("recording")
+    p.add_argument("--plot", default=None, help="contact timeline PNG (default: in the policy)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_score_learning)
     p = sub.add_parser("diagrams", help="write GraphViz renders of the Diagrams")
     from dishwash.diagrams import DIAGRAMS_DIR
 
@@ -176,7 +234,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_diagrams)
     p = sub.add_parser("bench", help="benchmarks (whole-process medians)")
-    p.add_argument("what", choices=["station"])
+    p.add_argument("what", choices=["station", "learn"])
+    p.add_argument("recording", nargs="?", help="bench learn: the recording to learn")
+    p.add_argument("--segmenter", choices=["color", "label"], default="color")
+    p.add_argument("--frame-step", type=int, default=1)
+    p.add_argument("--no-profile", action="store_true",
+                   help="bench learn: skip the profiled run that splits the time by stage")
     p.add_argument("--scenario", default="lab")
     p.add_argument("--runs", type=int, default=3)
     p.add_argument("--sim-seconds", type=float, default=10.0)

@@ -11,10 +11,11 @@ from dishwash.learning.contacts import (
     classify,
     cloud_distance,
     contact_locations,
+    drop_short_runs,
     hysteresis,
     intervals,
 )
-from dishwash.learning.primitives import PrimitiveSequencer, boundary_error, sequence
+from dishwash.learning.primitives import PrimitiveSequencer, boundary_error, hand_speed, sequence
 from dishwash.vision.fusion import Cloud
 
 
@@ -47,6 +48,12 @@ def test_forward_and_reverse_keep_fewer_changes():
         forward.tolist()
     unseen = np.array([5, np.nan, np.nan, 5, 30]) / 1000 * np.array([1, 1, 1, 1, 1])
     assert classify(unseen).tolist() == [True, True, True, True, False]
+
+
+def test_one_frame_glitches_are_dropped():
+    d = np.array([30, 30, 4, 30, 30, 4, 4, 4, 30, 4, 4, 4]) / 1000
+    assert classify(d).tolist() == [False] * 5 + [True] * 3 + [True] + [True] * 3
+    assert drop_short_runs(np.array([0, 1, 0, 0, 1], bool), 2).tolist() == [0, 0, 0, 0, 1]
 
 
 def test_intervals():
@@ -82,16 +89,27 @@ def test_sequencer_turns_a_known_timeline_into_the_known_primitives():
     lever = (t >= 1.0) & (t < 2.0)
     bowl = (t >= 4.0) & (t < 8.0)
     bowl_rack = t >= 7.5
-    speed = np.abs(np.sin(t))  # the hand is slowest near pi
+    speed = np.full(len(t), 0.5)
+    # At rest where the hand entered (0.6 s) and again before reaching for the lever (0.8,
+    # 0.9 s: its home); between the contacts at rest at 2.5 s and 3.1 s, back home at 3.1 s;
+    # at rest after the last (8.5, 8.6 s) and again where it left (9.5 s on).
+    for when, v in [(0.6, 0.0), (0.8, 0.05), (0.9, 0.02), (2.5, 0.01), (3.1, 0.02),
+                    (8.5, 0.01), (8.6, 0.03)]:
+        speed[np.isclose(t, when)] = v
+    speed[t >= 9.5] = 0.0
+    centres = np.column_stack([t, np.zeros_like(t), np.ones_like(t)])
+    centres[np.isclose(t, 3.1)] = centres[np.isclose(t, 0.9)]
     prims = sequence(t, {"lever": lever, "bowl": bowl}, {("bowl", "rack"): bowl_rack},
-                     start=0.5, hand_speed=speed)
+                     start=0.5, hand_speed=speed, hand_centres=centres)
     assert [(p.type, p.object) for p in prims] == [
         ("make_contact", "lever"), ("maintain_contact", "lever"), ("break_contact", "lever"),
         ("make_contact", "bowl"), ("maintain_contact", "bowl"), ("break_contact", "bowl")]
-    assert prims[0].start == 0.5 and prims[0].end == pytest.approx(1.0)
-    assert prims[2].end == pytest.approx(3.1) == prims[3].start  # slowest hand between
+    assert prims[0].start == pytest.approx(0.9) and prims[0].end == pytest.approx(1.0)
+    assert prims[2].end == pytest.approx(3.1) == prims[3].start  # back home
     assert prims[4].events == [{"time": 7.5, "with": "rack", "contact": True}]
-    assert prims[5].end == pytest.approx(10.0)
+    assert prims[5].end == pytest.approx(8.5)
+    no_speed = sequence(t, {"lever": lever}, start=0.5)
+    assert no_speed[0].start == 0.5 and no_speed[-1].end == pytest.approx(10.0)
     with pytest.raises(ValueError, match="one object at a time"):
         sequence(t, {"lever": lever, "bowl": (t > 1.5) & (t < 3)})
 
@@ -102,6 +120,14 @@ def test_boundary_error():
     assert boundary_error(a, b) == pytest.approx(0.15)
     with pytest.raises(ValueError, match="differ"):
         boundary_error(a, [{**b[0], "object": "y"}])
+
+
+def test_hand_speed_from_centroids():
+    t = np.arange(0, 1.01, 0.1)
+    centres = np.column_stack([0.3 * t, np.zeros_like(t), np.ones_like(t)])
+    centres[5] = np.nan  # unseen
+    speed = hand_speed(t, centres, window=0.2)
+    assert speed[2] == pytest.approx(0.3) and np.isnan(speed[4]) and np.isnan(speed[6])
 
 
 def test_classifier_and_sequencer_systems():
@@ -119,7 +145,7 @@ def test_classifier_and_sequencer_systems():
     cc = classifier.GetMyContextFromRoot(context)
     for t, gap in [(0.0, 0.1), (0.1, 0.05), (0.2, 0.005), (0.3, 0.004), (0.4, 0.05)]:
         hand = Cloud(np.array([[gap, 0, 0]]), np.zeros((1, 3)))
-        classifier.get_input_port().FixValue(cc, {"bowl": bowl, "hand": hand})
+        classifier.GetInputPort("object_clouds").FixValue(cc, {"bowl": bowl, "hand": hand})
         simulator.AdvanceTo(t + 0.05)
     prims = sequencer.get_output_port().Eval(sequencer.GetMyContextFromRoot(context))
     assert [p.type for p in prims] == ["make_contact", "maintain_contact", "break_contact"]

@@ -69,7 +69,7 @@ def test_estimator_system_keeps_state():
     X = RigidTransform(RollPitchYaw(0, 0, 0.3), [0.2, -0.3, 0.9])
     system = IcpPoseEstimator({"bowl": model}, period=0.1)
     context = system.CreateDefaultContext()
-    system.get_input_port().FixValue(context, {"bowl": _observe(model, X,
+    system.GetInputPort("object_clouds").FixValue(context, {"bowl": _observe(model, X,
                                                                 np.random.default_rng(3))})
     from pydrake.systems.analysis import Simulator
 

@@ -17,6 +17,8 @@ from pydrake.systems.framework import LeafSystem
 from scipy.cluster.hierarchy import fcluster, linkage
 from scipy.spatial import cKDTree
 
+from dishwash.vision.fusion import Cloud
+
 MAKE = 0.010  # m: closer than this makes contact
 BREAK = 0.020  # m: farther than this breaks it
 
@@ -48,11 +50,29 @@ def changes(states: np.ndarray) -> int:
     return int(np.count_nonzero(np.diff(states.astype(np.int8))))
 
 
+def drop_short_runs(states: np.ndarray, min_run: int) -> np.ndarray:
+    """Runs (of contact, then of no contact) shorter than `min_run` samples flipped: a
+    contact seen in one frame only is a segmentation glitch, not a touch. Runs cut off by
+    the start or the end are kept."""
+    out = np.asarray(states, bool).copy()
+    for value in (True, False):
+        i = 0
+        while i < len(out):
+            j = i
+            while j < len(out) and out[j] == out[i]:
+                j += 1
+            if out[i] == value and j - i < min_run and i > 0 and j < len(out):
+                out[i:j] = not value
+            i = j
+    return out
+
+
 def classify(distances: np.ndarray, make: float = MAKE, brk: float = BREAK,
-             max_gap: int = 15) -> np.ndarray:
+             max_gap: int = 15, min_run: int = 2) -> np.ndarray:
     """Hysteresis forward and in reverse; the one with fewer contact changes (forward on a
-    tie). Unknown distances (NaN: not seen) hold the previous state for up to `max_gap`
-    samples (a short occlusion); longer gaps count as apart."""
+    tie); runs shorter than `min_run` samples dropped. Unknown distances (NaN: not seen)
+    hold the previous state for up to `max_gap` samples (a short occlusion); longer gaps
+    count as apart."""
     d = np.asarray(distances, float).copy()
     unknown = np.isnan(d)
     run = 0
@@ -63,8 +83,8 @@ def classify(distances: np.ndarray, make: float = MAKE, brk: float = BREAK,
         lead = int(np.argmax(~unknown)) if (~unknown).any() else len(d)
         if lead > max_gap:
             d[:lead] = np.inf
-    forward = hysteresis(d, make, brk)
-    reverse = hysteresis(d[::-1], make, brk)[::-1]
+    forward = drop_short_runs(hysteresis(d, make, brk), min_run)
+    reverse = drop_short_runs(hysteresis(d[::-1], make, brk)[::-1], min_run)
     return reverse if changes(reverse) < changes(forward) else forward
 
 
@@ -127,6 +147,23 @@ class WaterCylinder:
         return float(np.min(np.hypot(np.maximum(radial, 0), axial)))
 
 
+def pair_distance(a: str, b: str, clouds: dict, static: dict, water: WaterCylinder | None
+                  ) -> float:
+    """The distance between two named things (NaN when one is not seen): clouds by KD-tree,
+    the water by its cylinder, a static model (the environment) by its own KD-tree."""
+    if a not in clouds or len(clouds[a]) == 0:
+        return np.nan
+    points = clouds[a].points
+    if b == "water":
+        return water.distance(points) if water is not None else np.nan
+    if b in static:
+        d, _ = static[b].tree_W.query(points, k=1)
+        return float(d.min())
+    if b in clouds and len(clouds[b]):
+        return cloud_distance(points, clouds[b].points)
+    return np.nan
+
+
 class ContactClassifier(LeafSystem):
     """Records pair distances each update; outputs the classified contact timeline so far.
 
@@ -135,11 +172,23 @@ class ContactClassifier(LeafSystem):
         name: ContactClassifier
         input_ports:
         - object_clouds
+        - models
+        - poses
         output_ports:
         - contacts
 
-    `object_clouds` is {name: Cloud (W)} including 'hand' (and 'water' is deduced from
-    'outlet'); `contacts` is {"times": [...], "pairs": {(a, b): bool array}}.
+    `object_clouds` is {name: Cloud (W)} including 'hand'; 'water' is deduced from 'outlet'
+    (its cloud, else its model), and a static model on the optional `models` port ({name:
+    vision.models.Model}, the environment) is a pair member too. Where the optional `poses`
+    port (an IcpPoseEstimator's) has a good estimate of an object with a model, the model's
+    points at that pose stand in for the object's observed cloud: they are averaged over
+    many frames and include the parts the hand hides, where one frame's cloud is as noisy
+    as the sensor. For each (object, 'hand') pair closer than `brk` the contact locations
+    (`contact_locations`, in the object's frame) are kept too. `contacts` is {"times":
+    [...], "pairs": {(a, b): bool array}, "distances": {(a, b): array}, "hand": N x 3 hand
+    centroids (NaN where unseen), "locations": {(object, 'hand'): [K x 3 per sample]}}.
+    Until a pair's members are all there (a static model arrives late) its distance is
+    unknown (NaN).
     """
 
     def __init__(self, pairs: list[tuple[str, str]], period: float, make: float = MAKE,
@@ -147,31 +196,49 @@ class ContactClassifier(LeafSystem):
         super().__init__()
         self._pairs, self._make, self._brk = pairs, make, brk
         self._clouds = self.DeclareAbstractInputPort("object_clouds", AbstractValue.Make({}))
+        self._models = self.DeclareAbstractInputPort("models", AbstractValue.Make({}))
+        self._poses = self.DeclareAbstractInputPort("poses", AbstractValue.Make({}))
         self._history = self.DeclareAbstractState(AbstractValue.Make(
-            {"times": [], "distances": {p: [] for p in pairs}}))
+            {"times": [], "distances": {p: [] for p in pairs}, "hand": [],
+             "locations": {p: [] for p in pairs if p[1] == "hand"}}))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
         self.DeclareAbstractOutputPort("contacts", lambda: AbstractValue.Make({}), self._calc)
 
     def _update(self, context, state) -> None:
-        clouds = self._clouds.Eval(context)
+        models = self._models.Eval(context) if self._models.HasValue(context) else None
+        static = {n: m for n, m in (models or {}).items() if m.static}
+        clouds = dict(self._clouds.Eval(context))
+        poses = self._poses.Eval(context) if self._poses.HasValue(context) else {}
+        X_WO = {}
+        for name, est in poses.items():
+            if est.ok and models and name in models and name in clouds:
+                model = models[name].cloud
+                clouds[name] = Cloud(est.X_WO.multiply(model.points.T).T, model.colors)
+                X_WO[name] = est.X_WO
         old = context.get_abstract_state(self._history).get_value()
-        new = {"times": [*old["times"], context.get_time()],
-               "distances": {p: list(v) for p, v in old["distances"].items()}}
         water = None
         if "outlet" in clouds and len(clouds["outlet"]):
             water = WaterCylinder.from_outlet(clouds["outlet"].points)
-        for a, b in self._pairs:
-            if b == "water":
-                d = water.distance(clouds[a].points) if water and a in clouds else np.nan
-            elif a in clouds and b in clouds:
-                d = cloud_distance(clouds[a].points, clouds[b].points)
-            else:
-                d = np.nan
-            new["distances"][(a, b)].append(d)
+        elif models and "outlet" in models:
+            water = WaterCylinder.from_outlet(models["outlet"].points_W())
+        hand = clouds.get("hand")
+        centre = hand.points.mean(axis=0) if hand is not None and len(hand) else np.full(3, np.nan)
+        d = {p: pair_distance(*p, clouds, static, water) for p in self._pairs}
+        locations = {}
+        for (a, b), history in old["locations"].items():
+            here = np.zeros((0, 3))
+            if d[(a, b)] < self._brk and a in X_WO:
+                here = contact_locations(clouds[a].points, clouds[b].points, X_WO[a])
+            locations[(a, b)] = [*history, here]
+        new = {"times": [*old["times"], context.get_time()], "hand": [*old["hand"], centre],
+               "distances": {p: [*old["distances"][p], d[p]] for p in self._pairs},
+               "locations": locations}
         state.get_mutable_abstract_state(self._history).set_value(new)
 
     def _calc(self, context, output) -> None:
         h = context.get_abstract_state(self._history).get_value()
-        output.set_value({"times": np.asarray(h["times"]), "pairs": {
-            p: classify(np.asarray(d, float), self._make, self._brk)
-            for p, d in h["distances"].items()}})
+        distances = {p: np.asarray(d, float) for p, d in h["distances"].items()}
+        output.set_value({
+            "times": np.asarray(h["times"]), "hand": np.asarray(h["hand"]).reshape(-1, 3),
+            "distances": distances, "locations": h["locations"],
+            "pairs": {p: classify(d, self._make, self._brk) for p, d in distances.items()}})

@@ -2,9 +2,10 @@
 each object cut the demonstration into make / maintain / break contact primitives.
 
 For each hand-object contact interval [on, off]: `make_contact` runs from the end of the
-previous primitive (or the first moment after the empty scene) to `on`, `maintain_contact`
-from `on` to `off`, `break_contact` from `off` until the hand is most still before its next
-approach (or the end). Object-object contact changes inside a maintain primitive are kept as
+previous primitive (or, for the first, the hand's most still moment before it: where it
+starts to reach) to `on`, `maintain_contact` from `on` to `off`, `break_contact` from `off`
+until the hand is most still before its next approach (or, after the last contact, before it
+leaves the scene). Object-object contact changes inside a maintain primitive are kept as
 its events: they are where the policy's relative poses are learned.
 """
 
@@ -34,21 +35,93 @@ class Primitive:
                 "end": round(self.end, 4), "events": self.events}
 
 
-def _split_time(t0: float, t1: float, times: np.ndarray, hand_speed: np.ndarray | None) -> float:
-    """Where the free time between two contacts divides: the hand's slowest moment, else the
-    middle."""
+def hand_speed(times: np.ndarray, centres: np.ndarray, window: float = 0.2) -> np.ndarray:
+    """The hand's speed (m/s) from its centroids, by differences across `window` seconds
+    (a cloud's centroid jitters from frame to frame); NaN where the hand is not seen."""
+    times, centres = np.asarray(times, float), np.asarray(centres, float).reshape(-1, 3)
+    speed = np.full(len(times), np.nan)
+    if len(times) < 3:
+        return speed
+    k = max(1, int(round(0.5 * window / np.median(np.diff(times)))))
+    for i in range(len(times)):
+        a, b = max(0, i - k), min(len(times) - 1, i + k)
+        if b > a and np.isfinite(centres[a]).all() and np.isfinite(centres[b]).all():
+            speed[i] = np.linalg.norm(centres[b] - centres[a]) / (times[b] - times[a])
+    return speed
+
+
+def _split_time(t0: float, t1: float, times: np.ndarray, hand_speed: np.ndarray | None,
+                default: float | None = None) -> float:
+    """Where the free time between t0 and t1 divides: the hand's slowest moment, else
+    `default` (the middle if None)."""
     if hand_speed is not None:
         inside = (times > t0) & (times < t1) & np.isfinite(hand_speed)
         if inside.any():
             return float(times[inside][np.argmin(hand_speed[inside])])
-    return 0.5 * (t0 + t1)
+    return 0.5 * (t0 + t1) if default is None else default
+
+
+STILL = 0.08  # m/s: slower than this, the hand is at rest
+
+
+def _rests(t0: float, t1: float, times: np.ndarray, speed: np.ndarray) -> list[int]:
+    """The sample where the hand is slowest in each rest (a run of samples under STILL)
+    strictly between t0 and t1."""
+    inside = np.flatnonzero((times > t0) & (times < t1) & np.isfinite(speed))
+    still = inside[speed[inside] < STILL]
+    if len(still) == 0:
+        return []
+    runs = np.split(still, np.flatnonzero(np.diff(still) > 1) + 1)
+    return [int(r[np.argmin(speed[r])]) for r in runs]
+
+
+def _moving_between(i: int, j: int, speed: np.ndarray) -> bool:
+    s = speed[min(i, j):max(i, j) + 1]
+    return bool(np.any(s[np.isfinite(s)] >= STILL))
+
+
+def _first_stop(t0: float, t1: float, times: np.ndarray, speed: np.ndarray | None,
+                default: float) -> float:
+    """Before the first contact: the end of the hand's first motion (it comes into the
+    scene, stops, then reaches)."""
+    if speed is None:
+        return default
+    seen = np.flatnonzero((times > t0) & np.isfinite(speed))
+    rests = _rests(t0, t1, times, speed)
+    moved = [r for r in rests if len(seen) and _moving_between(seen[0], r, speed)]
+    return float(times[moved[0]]) if moved else default
+
+
+def _last_stop(t0: float, t1: float, times: np.ndarray, speed: np.ndarray | None,
+               default: float) -> float:
+    """After the last contact: where the hand's last motion (leaving) starts."""
+    if speed is None:
+        return default
+    seen = np.flatnonzero((times < t1) & np.isfinite(speed))
+    rests = _rests(t0, t1, times, speed)
+    before = [r for r in rests if len(seen) and _moving_between(r, seen[-1], speed)]
+    return float(times[before[-1]]) if before else default
+
+
+def _between(t0: float, t1: float, times: np.ndarray, speed: np.ndarray | None,
+             centres: np.ndarray | None, home: np.ndarray | None) -> float:
+    """Between two contacts: the hand's rest nearest its home (where it first stopped after
+    coming into the scene: a demonstrator goes back there between steps), else the slowest
+    moment, else the middle."""
+    if speed is not None and centres is not None and home is not None:
+        rests = _rests(t0, t1, times, speed)
+        if rests:
+            return float(times[min(rests, key=lambda r: np.linalg.norm(centres[r] - home))])
+    return _split_time(t0, t1, times, speed)
 
 
 def sequence(times: np.ndarray, hand_contacts: dict[str, np.ndarray],
              object_contacts: dict[tuple[str, str], np.ndarray] | None = None,
-             start: float | None = None, hand_speed: np.ndarray | None = None) -> list[Primitive]:
+             start: float | None = None, hand_speed: np.ndarray | None = None,
+             hand_centres: np.ndarray | None = None) -> list[Primitive]:
     """Primitives from contact states sampled at `times`: `hand_contacts` maps an object to
-    its hand-contact states, `object_contacts` maps pairs to theirs."""
+    its hand-contact states, `object_contacts` maps pairs to theirs; `hand_speed` and
+    `hand_centres` (N x 3) place the boundaries between contacts."""
     times = np.asarray(times, float)
     spans = sorted((on, off, obj) for obj, s in hand_contacts.items()
                    for on, off in intervals(np.asarray(s, bool), times))
@@ -58,9 +131,17 @@ def sequence(times: np.ndarray, hand_contacts: dict[str, np.ndarray],
                              "at a time is supported")
     out: list[Primitive] = []
     t = times[0] if start is None else start
+    home = None
+    if spans:
+        first = _first_stop(t, spans[0][0], times, hand_speed, t)
+        if hand_centres is not None and first != t:
+            home = np.asarray(hand_centres, float)[int(np.searchsorted(times, first))]
+        t = first
     for k, (on, off, obj) in enumerate(spans):
-        nxt = spans[k + 1][0] if k + 1 < len(spans) else None
-        end = times[-1] if nxt is None else _split_time(off, nxt, times, hand_speed)
+        if k + 1 == len(spans):
+            end = _last_stop(off, times[-1] + 1e-9, times, hand_speed, times[-1])
+        else:
+            end = _between(off, spans[k + 1][0], times, hand_speed, hand_centres, home)
         maintain = Primitive("maintain_contact", obj, on, off)
         for pair, states in (object_contacts or {}).items():
             if obj not in pair:
@@ -115,4 +196,6 @@ class PrimitiveSequencer(LeafSystem):
         hand = {(b if a == "hand" else a): s for (a, b), s in c["pairs"].items()
                 if "hand" in (a, b)}
         objects = {p: s for p, s in c["pairs"].items() if "hand" not in p}
-        output.set_value(sequence(c["times"], hand, objects, self._start))
+        speed = hand_speed(c["times"], c["hand"]) if "hand" in c else None
+        output.set_value(sequence(c["times"], hand, objects, self._start, speed,
+                                  c.get("hand")))

@@ -68,6 +68,34 @@ def _pose(X) -> list | None:
     return None if X is None else np.round(X.GetAsMatrix4(), 7).tolist()
 
 
+def contact_truth(scene: DemoScene, script, cluster: float = 0.02) -> list[dict]:
+    """For each make-contact primitive of the script, where the hand touches the object when
+    it makes contact: the centres of the clusters of touch points, in the object's frame
+    (a dish's body frame; the lever's body frame)."""
+    from scipy.cluster.hierarchy import fcluster, linkage
+
+    context = scene.CreateDefaultContext()
+    out = []
+    for prim in script.primitives:
+        if prim["type"] != "make_contact":
+            continue
+        t = prim["end"] + 1e-3
+        state = script.state(t)
+        scene.set_hand(context, state.X_WH, state.grip)
+        for name, X in state.dishes.items():
+            scene.set_dish(context, name, X)
+        scene.set_lever(context, state.lever)
+        p_W = scene.touch_points(context, prim["object"], "hand", distance=0.01)
+        if len(p_W) > 1:
+            labels = fcluster(linkage(p_W, "single"), cluster, "distance")
+            p_W = np.array([p_W[labels == k].mean(axis=0) for k in np.unique(labels)])
+        X_WO = scene.body_pose(context, prim["object"])
+        out.append({"object": prim["object"], "time": prim["end"],
+                    "X_WO": _pose(X_WO),
+                    "locations_O": np.round(X_WO.inverse().multiply(p_W.T).T, 5).tolist()})
+    return out
+
+
 def synthesize_demo(*, scenario: Scenario, task: str, out: Path,
                     progress: Callable[[int, int], None] | None = None,
                     overwrite: bool = False) -> Path:
@@ -116,6 +144,7 @@ def synthesize_demo(*, scenario: Scenario, task: str, out: Path,
                 progress(i + 1, frames)
         write_json(gt / "frames.json", per_frame)
         write_json(gt / "primitives.json", script.primitives)
+        write_json(gt / "contacts.json", contact_truth(scene, script))
         write_json(gt / "script.json", [{"name": s.name, "start": round(s.start, 6),
                                          "duration": round(s.duration, 6)}
                                         for s in script.segments])

@@ -1,19 +1,29 @@
 """Model construction (paper step d): clouds to meshes that Drake can collide with.
 
-Statistical outlier removal and Poisson surface reconstruction (Open3D), then convex
-decomposition (CoACD), written as an OBJ visual mesh, one OBJ per convex part and an SDF
-whose collision geometry is those parts (`drake:declare_convex`).
+`ModelBuilder` (the Drake system) gathers the environment cloud from the empty-scene frames
+(the prompted objects' points taken out) and each object's cloud from the same frames, where
+nothing hides them, and outputs the model clouds that pose estimation and contact detection
+use. `build_meshes` turns a model cloud into files: statistical outlier removal and Poisson
+surface reconstruction (Open3D), convex decomposition (CoACD), an OBJ visual mesh, one OBJ
+per convex part and an SDF whose collision geometry is those parts (`drake:declare_convex`).
+Meshes take tens of seconds and nothing in the learning Diagram needs them, so the learning
+driver builds them in a worker process while the Diagram tracks.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import coacd  # noqa: E402,I001  (after open3d, see above)
 import numpy as np
 import open3d as o3d  # must be imported before coacd (std::bad_cast otherwise)
 import trimesh
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import LeafSystem
+from scipy.spatial import cKDTree
 
 from dishwash.fileio import atomic_write
 from dishwash.vision.fusion import Cloud
@@ -50,19 +60,48 @@ def poisson_mesh(cloud: Cloud, depth: int = 8, density_quantile: float = 0.02,
     return trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), process=True)
 
 
-def convex_parts(mesh: trimesh.Trimesh, threshold: float = 0.08, max_parts: int = 24,
-                 seed: int = 0, max_faces: int = 4000) -> list[trimesh.Trimesh]:
-    """CoACD's approximate convex decomposition, of the mesh decimated (Open3D quadric
-    decimation) to at most `max_faces` triangles: CoACD's time grows fast with the size of
-    its input, and a room-sized Poisson mesh has far more triangles than collision needs."""
+@dataclass(frozen=True)
+class Decomposition:
+    """CoACD settings. CoACD's time grows with its voxel resolution (`preprocess`), its
+    sampling (`resolution`) and its tree search; the defaults below were measured on this
+    project's Poisson meshes (`dishwash bench learn` reports the time)."""
+
+    threshold: float = 0.15  # concavity allowed, as a fraction of the bounding-box diagonal
+    max_parts: int = 12
+    max_faces: int = 1000  # the mesh is decimated (Open3D quadric decimation) to this first
+    preprocess: int = 20  # manifold-preprocessing voxel resolution
+    resolution: int = 500
+    mcts_iterations: int = 20
+
+
+# An object: coarse is enough for a held dish. The kitchen: fine enough that the sink stays
+# open (8 % of the basin's volume filled on the lab kitchen, against 60 % at the object
+# settings) for about 10 s.
+OBJECT_PARTS = Decomposition()
+ENVIRONMENT_PARTS = Decomposition(threshold=0.05, max_parts=64, max_faces=4000, preprocess=50,
+                                  resolution=1000)
+
+
+def decimate(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
+    if len(mesh.faces) <= max_faces:
+        return mesh
+    o3m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),
+                                    o3d.utility.Vector3iVector(mesh.faces))
+    o3m = o3m.simplify_quadric_decimation(max_faces)
+    return trimesh.Trimesh(np.asarray(o3m.vertices), np.asarray(o3m.triangles))
+
+
+def convex_parts(mesh: trimesh.Trimesh, settings: Decomposition = OBJECT_PARTS,
+                 seed: int = 0) -> list[trimesh.Trimesh]:
+    """CoACD's approximate convex decomposition of the mesh, decimated first: a room-sized
+    Poisson mesh has far more triangles than collision needs."""
     coacd.set_log_level("error")
-    if len(mesh.faces) > max_faces:
-        o3m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),
-                                        o3d.utility.Vector3iVector(mesh.faces))
-        o3m = o3m.simplify_quadric_decimation(max_faces)
-        mesh = trimesh.Trimesh(np.asarray(o3m.vertices), np.asarray(o3m.triangles))
-    parts = coacd.run_coacd(coacd.Mesh(mesh.vertices, mesh.faces), threshold=threshold,
-                            max_convex_hull=max_parts, seed=seed, preprocess_mode="auto")
+    mesh = decimate(mesh, settings.max_faces)
+    parts = coacd.run_coacd(
+        coacd.Mesh(mesh.vertices, mesh.faces), threshold=settings.threshold,
+        max_convex_hull=settings.max_parts, seed=seed, preprocess_mode="auto",
+        preprocess_resolution=settings.preprocess, resolution=settings.resolution,
+        mcts_iterations=settings.mcts_iterations, mcts_max_depth=2, mcts_nodes=10)
     return [trimesh.Trimesh(v, f, process=True) for v, f in parts]
 
 
@@ -103,3 +142,130 @@ def write_model(name: str, mesh: trimesh.Trimesh, parts: list[trimesh.Trimesh], 
 </sdf>
 """)
     return ModelFiles(sdf, visual, part_paths)
+
+
+@dataclass(frozen=True)
+class Model:
+    """A model cloud in its own frame O, and where O was (X_WO) in the frames it was built
+    from. Object frames are world-aligned with the origin at the bottom centre of the cloud;
+    the environment's frame is the world's."""
+
+    name: str
+    cloud: Cloud
+    X_WO: RigidTransform = field(default_factory=RigidTransform)
+    static: bool = False
+
+    def points_W(self) -> np.ndarray:
+        return self.X_WO.multiply(self.cloud.points.T).T
+
+    @cached_property
+    def tree_W(self) -> cKDTree:
+        """A KD-tree of the points in the world frame (for the static environment)."""
+        return cKDTree(self.points_W())
+
+
+def object_model(name: str, cloud_W: Cloud, voxel: float = 0.0025) -> Model:
+    """The object's cloud, outliers removed, in a world-aligned frame at its bottom centre."""
+    cloud = remove_outliers(Cloud.from_open3d(cloud_W.to_open3d().voxel_down_sample(voxel)))
+    p = cloud.points
+    origin = np.array([np.median(p[:, 0]), np.median(p[:, 1]), p[:, 2].min()])
+    return Model(name, Cloud(p - origin, cloud.colors), RigidTransform(origin))
+
+
+def environment_model(scene_W: Cloud, objects_W: list[Cloud], clearance: float = 0.02,
+                      voxel: float = 0.01) -> Model:
+    """The scene without the prompted objects' points (nor anything within `clearance` of
+    them), downsampled and outliers removed, in the world frame."""
+    scene = Cloud.from_open3d(scene_W.to_open3d().voxel_down_sample(voxel))
+    objects = Cloud.concatenate(objects_W)
+    if len(objects) and len(scene):
+        d, _ = cKDTree(objects.points).query(scene.points, k=1)
+        scene = Cloud(scene.points[d > clearance], scene.colors[d > clearance])
+    return Model("environment", remove_outliers(scene), RigidTransform(), static=True)
+
+
+def build_meshes(model: Model, out: Path) -> ModelFiles:
+    """Poisson mesh, CoACD parts and the SDF of one model, written into `out`."""
+    if model.static:
+        mesh = poisson_mesh(model.cloud, depth=8, normal_radius=0.03,
+                            camera_side=np.array([0.0, 0.0, 3.0]))
+        return write_model(model.name, mesh, convex_parts(mesh, ENVIRONMENT_PARTS), out,
+                           static=True)
+    mesh = poisson_mesh(model.cloud, depth=7, normal_radius=0.01)
+    return write_model(model.name, mesh, convex_parts(mesh, OBJECT_PARTS), out)
+
+
+class ModelBuilder(LeafSystem):
+    """Model clouds of the environment and of each prompted object.
+
+    .. pydrake_system::
+
+        name: ModelBuilder
+        input_ports:
+        - cloud
+        - object_clouds
+        output_ports:
+        - models
+
+    The environment is the fused scene `cloud` of the updates up to `environment_until` (the
+    empty-scene frames), without the objects' points; each object's model is its clouds (W)
+    of the updates up to `objects_until`, from the frames where it is seen whole: at least
+    `clearance` from the `hand`'s cloud (before the hand reaches it). The first update at or
+    after `objects_until` builds the models. `models` is {} before that, then {name: Model} for the
+    environment and every object with at least `min_points` points; `missing` names the
+    others.
+    """
+
+    def __init__(self, objects: list[str], environment_until: float, objects_until: float,
+                 period: float, hand: str = "hand", clearance: float = 0.05,
+                 min_points: int = 20):
+        super().__init__()
+        self._objects, self._hand, self._clearance = list(objects), hand, clearance
+        self._env_until, self._until = environment_until, max(objects_until, environment_until)
+        self._min = min_points
+        self._scene = self.DeclareAbstractInputPort("cloud", AbstractValue.Make(Cloud()))
+        self._clouds = self.DeclareAbstractInputPort("object_clouds", AbstractValue.Make({}))
+        self._state = self.DeclareAbstractState(AbstractValue.Make(
+            {"scene": [], "objects": {o: [] for o in objects}, "models": {}}))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
+        self.DeclareAbstractOutputPort(
+            "models", lambda: AbstractValue.Make({}),
+            lambda context, out: out.set_value(self._value(context)["models"]))
+
+    def _value(self, context) -> dict:
+        return context.get_abstract_state(self._state).get_value()
+
+    def missing(self, context) -> list[str]:
+        """Objects with too few points for a model (once the models are built)."""
+        models = self._value(context)["models"]
+        return [o for o in self._objects if models and o not in models]
+
+    def _whole(self, cloud: Cloud, hand: Cloud | None) -> bool:
+        if len(cloud) < self._min:
+            return False
+        if hand is None or len(hand) == 0:
+            return True
+        d, _ = cKDTree(hand.points).query(cloud.points, k=1)
+        return bool(d.min() > self._clearance)
+
+    def _update(self, context, state) -> None:
+        old = self._value(context)
+        t = context.get_time()
+        if old["models"]:
+            return
+        clouds = self._clouds.Eval(context)
+        hand = clouds.get(self._hand)
+        seen = {o: [*old["objects"][o], *([clouds[o]] if o in clouds and self._whole(
+            clouds[o], hand) else [])] for o in self._objects}
+        scene = old["scene"]
+        if t <= self._env_until + 1e-9:
+            scene = [*scene, self._scene.Eval(context)]
+        new = {"scene": scene, "objects": seen, "models": {}}
+        if t >= self._until - 1e-9:
+            objects = {o: Cloud.concatenate(c) for o, c in seen.items()}
+            models = {o: object_model(o, c) for o, c in objects.items() if len(c) >= self._min}
+            models = {o: m for o, m in models.items() if len(m.cloud) >= self._min}
+            models["environment"] = environment_model(Cloud.concatenate(scene),
+                                                       list(objects.values()))
+            new = {"scene": [], "objects": {o: [] for o in self._objects}, "models": models}
+        state.get_mutable_abstract_state(self._state).set_value(new)

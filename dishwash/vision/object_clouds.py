@@ -7,6 +7,7 @@ each object takes the cluster nearest where it was last seen.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
@@ -36,9 +37,12 @@ def clusters(cloud: Cloud, gap: float = CLUSTER_GAP, max_points: int = 3000) -> 
     return sorted(out, key=len, reverse=True)
 
 
-def split_shared(cloud: Cloud, names: list[str], last: dict[str, np.ndarray]) -> dict[str, Cloud]:
-    """Gives each of `names` the cluster nearest its last position (a greedy match)."""
-    parts = clusters(cloud)
+def split_shared(cloud: Cloud, names: list[str], last: dict[str, np.ndarray],
+                 min_points: int = 20) -> dict[str, Cloud]:
+    """Gives each of `names` the cluster nearest its last position (a greedy match), those
+    with no last position the largest left. Clusters under `min_points` (a segmenter's
+    stray pixels) are no one's."""
+    parts = [c for c in clusters(cloud) if len(c) >= min_points]
     out = {n: Cloud() for n in names}
     free = list(range(len(parts)))
     for name in sorted(names, key=lambda n: n not in last):  # the ones with a past first
@@ -53,19 +57,60 @@ def split_shared(cloud: Cloud, names: list[str], last: dict[str, np.ndarray]) ->
     return out
 
 
+def smooth_depth(depth_m: np.ndarray, mask: np.ndarray, window: int = 5,
+                 outlier: float = 0.02) -> np.ndarray:
+    """The depth averaged over each pixel's `window` x `window` neighbours inside the same
+    mask (normalized convolution: the background never bleeds into an object), twice: the
+    second pass leaves out neighbours more than `outlier` metres from the first mean (mixed
+    pixels at the silhouette). Depth-sensor noise is independent from pixel to pixel, so
+    this divides it by up to `window`; 0 outside the mask or where nothing is left."""
+    valid = mask & (depth_m > 0)
+    out = np.zeros_like(depth_m, dtype=np.float32)
+    if not valid.any():
+        return out
+    d = np.where(valid, depth_m, 0).astype(np.float32)
+    w = valid.astype(np.float32)
+    k = (window, window)
+    mean = cv2.boxFilter(d, -1, k, normalize=False) / np.maximum(
+        cv2.boxFilter(w, -1, k, normalize=False), 1e-6)
+    inlier = (valid & (np.abs(d - mean) < outlier)).astype(np.float32)
+    total = cv2.boxFilter(inlier, -1, k, normalize=False)
+    mean2 = cv2.boxFilter(d * inlier, -1, k, normalize=False) / np.maximum(total, 1e-6)
+    keep = valid & (total >= 0.25 * window * window)
+    out[keep] = mean2[keep]
+    return out
+
+
 def object_clouds(depths: dict[str, np.ndarray], cameras: list[CameraInfo],
                   masks: dict[str, dict[str, np.ndarray]], colors: dict[str, str],
                   last: dict[str, np.ndarray], workspace: Workspace, voxel: float = 0.004,
-                  stride: int = 1) -> dict[str, Cloud]:
+                  stride: int = 1, anchors: dict[str, str] | None = None,
+                  smooth: dict[str, int] | None = None) -> dict[str, Cloud]:
     """{object: Cloud in W}; `colors` maps each object to its mask's key (its colour word),
-    so objects sharing one are split in 3D."""
+    so objects sharing one are split in 3D. `anchors` maps an object to another whose
+    position stands in for its own until it has been seen (the lever is on the faucet, by
+    the outlet); objects with no anchor and no past take the largest clusters left. `smooth`
+    maps objects to a window over which their masked depth is first averaged
+    (`smooth_depth`)."""
+    anchors = anchors or {}
     by_key: dict[str, list[str]] = {}
     for obj, key in colors.items():
         by_key.setdefault(key, []).append(obj)
-    out = {}
-    for objs in by_key.values():
-        views = [(depths[c.name], c.K, c.X_WC, None, masks[c.name][objs[0]], stride)
-                 for c in cameras]
+    out: dict[str, Cloud] = {}
+    # Groups of one first: the anchors' clouds are then known to the shared groups.
+    for objs in sorted(by_key.values(), key=len):
+        if len(objs) > 1:
+            last = dict(last)
+            for o in objs:
+                a = anchors.get(o)
+                if o not in last and a in out and len(out[a]):
+                    last[o] = out[a].points.mean(axis=0)
+        window = max((smooth or {}).get(o, 0) for o in objs)
+        views = []
+        for c in cameras:
+            mask = masks[c.name][objs[0]]
+            depth = smooth_depth(depths[c.name], mask, window) if window > 1 else depths[c.name]
+            views.append((depth, c.K, c.X_WC, None, mask, stride))
         cloud = fuse(views, workspace, voxel)
         if len(objs) == 1:
             out[objs[0]] = largest_cluster(cloud)
@@ -101,8 +146,10 @@ class ObjectClouds(LeafSystem):
     def __init__(self, cameras: list[CameraInfo], colors: dict[str, str], period: float,
                  workspace: Workspace | None = None, voxel: float = 0.004, stride: int = 1,
                  initial: dict[str, np.ndarray] | None = None,
-                 static: dict[str, Cloud] | None = None):
+                 static: dict[str, Cloud] | None = None, anchors: dict[str, str] | None = None,
+                 smooth: dict[str, int] | None = None):
         super().__init__()
+        self._anchors, self._smooth = dict(anchors or {}), dict(smooth or {})
         self._static = dict(static or {})  # e.g. the environment, passed through
         self._cameras, self._colors = cameras, colors
         self._workspace, self._voxel, self._stride = workspace or Workspace(), voxel, stride
@@ -120,7 +167,8 @@ class ObjectClouds(LeafSystem):
         masks = self._masks.Eval(context)
         last = context.get_abstract_state(self._last).get_value()
         return object_clouds(depths, self._cameras, masks, self._colors, last,
-                             self._workspace, self._voxel, self._stride)
+                             self._workspace, self._voxel, self._stride, self._anchors,
+                             self._smooth)
 
     def _calc(self, context, output) -> None:
         output.set_value({**self._static, **self._clouds(context)})

@@ -133,30 +133,58 @@ class IcpPoseEstimator(LeafSystem):
         name: IcpPoseEstimator
         input_ports:
         - object_clouds
+        - models
         output_ports:
         - poses
 
     `object_clouds` is {object: Cloud in W}; `poses` is {object: PoseEstimate} (X_WO in the
-    world frame), held in abstract state and updated every `period` seconds.
+    world frame) for the clouds on the input now, each tracked from the estimate kept in
+    abstract state, which the update every `period` seconds replaces with `poses` (so a
+    system that reads `poses` in the same update sees this frame's estimates). The model
+    clouds (in O) are given to the constructor, or else read from the `models` input port
+    ({name: vision.models.Model}, e.g. a ModelBuilder's): nothing is estimated before they
+    arrive; static models (the environment) and names in `skip` are not posed.
     """
 
-    def __init__(self, models: dict[str, Cloud], period: float, voxel: float = 0.005,
-                 threshold: float = 0.01):
+    def __init__(self, models: dict[str, Cloud] | None, period: float, voxel: float = 0.005,
+                 threshold: float = 0.01, skip: tuple[str, ...] = ()):
         super().__init__()
         self._models, self._voxel, self._threshold = models, voxel, threshold
+        self._skip = skip
         self._clouds = self.DeclareAbstractInputPort("object_clouds", AbstractValue.Make({}))
+        self._model_port = self.DeclareAbstractInputPort("models", AbstractValue.Make({}))
         self._state = self.DeclareAbstractState(AbstractValue.Make({}))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
-        self.DeclareStateOutputPort("poses", self._state)
+        self.DeclareAbstractOutputPort("poses", lambda: AbstractValue.Make({}), self._calc)
 
-    def _update(self, context, state) -> None:
-        clouds = self._clouds.Eval(context)
+    def _model_clouds(self, context) -> dict[str, tuple[Cloud, RigidTransform | None]]:
+        """{name: (model cloud, prior pose for the first estimate)}."""
+        if self._models is not None:
+            return {n: (m, None) for n, m in self._models.items()}
+        return {n: (m.cloud, m.X_WO) for n, m in self._model_port.Eval(context).items()
+                if not m.static and n not in self._skip}
+
+    def _calc(self, context, output) -> None:
         old = context.get_abstract_state(self._state).get_value()
+        models = self._model_clouds(context)
+        if not models:
+            output.set_value(dict(old))
+            return
+        clouds = self._clouds.Eval(context)
         new = dict(old)
-        for name, model in self._models.items():
+        for name, (model, prior) in models.items():
             cloud = clouds.get(name)
             if cloud is None or len(cloud) < 20:
                 continue  # unseen this frame: keep the last estimate
-            new[name] = estimate_pose(model, cloud, old.get(name), self._voxel,
-                                      self._threshold)
-        state.get_mutable_abstract_state(self._state).set_value(new)
+            previous = old.get(name)
+            new[name] = estimate_pose(model, cloud, previous, self._voxel, self._threshold,
+                                      prior=prior if previous is None else None)
+        output.set_value(new)
+
+    def _update(self, context, state) -> None:
+        state.get_mutable_abstract_state(self._state).set_value(
+            dict(self.get_output_port().Eval(context)))
+
+    def estimates(self, context) -> dict[str, PoseEstimate]:
+        """The estimates of the last update (from the state: nothing is recomputed)."""
+        return context.get_abstract_state(self._state).get_value()

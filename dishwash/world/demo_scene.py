@@ -110,6 +110,11 @@ class DemoScene(WorldFacts, Diagram):
     def water_running(self, context) -> bool:
         return water_on(self.lever_angle(context), self._world.kitchen)
 
+    def body_pose(self, context, name: str) -> RigidTransform:
+        """A body's pose in the world (a dish, 'lever', or a kitchen part)."""
+        plant = self._world.plant
+        return plant.EvalBodyPoseInWorld(self._plant_context(context), plant.GetBodyByName(name))
+
     def X_WLever(self, context, angle: float) -> RigidTransform:
         """The lever body's pose at `angle` (the context is left as it was)."""
         plant, pc = self._world.plant, self._plant_context(context)
@@ -152,6 +157,24 @@ class DemoScene(WorldFacts, Diagram):
                 if _stream_hits(scene, X, w.kitchen):
                     pairs.add(tuple(sorted((name, "water"))))
         return pairs
+
+    def touch_points(self, context, a: str, b: str,
+                     distance: float = CONTACT_DISTANCE) -> np.ndarray:
+        """Where `a` touches `b`: the witness points on `a` (world frame, N x 3) of the
+        geometry pairs of the two closer than `distance`."""
+        w = self._world
+        query = w.scene_graph.get_query_output_port().Eval(
+            w.scene_graph.GetMyContextFromRoot(context))
+        inspector = query.inspector()
+        points = []
+        for p in query.ComputeSignedDistancePairwiseClosestPoints(distance):
+            owners = (self._owner(w.plant, inspector, p.id_A),
+                      self._owner(w.plant, inspector, p.id_B))
+            if owners == (a, b):
+                points.append(query.GetPoseInWorld(p.id_A).multiply(p.p_ACa))
+            elif owners == (b, a):
+                points.append(query.GetPoseInWorld(p.id_B).multiply(p.p_BCb))
+        return np.array(points).reshape(-1, 3)
 
     def _owner(self, plant, inspector, geometry_id) -> str:
         body = plant.GetBodyFromFrameId(inspector.GetFrameId(geometry_id))
