@@ -107,7 +107,7 @@ def _machine() -> str:
 # Stage -> the functions whose cumulative time is that stage's (none calls another's).
 STAGES = {
     "read frames (PNG decode)": [("reader.py", "read_rgb"), ("reader.py", "read_depth")],
-    "segmentation": [("segmentation.py", "segment")],
+    "segmentation": [("segmentation.py", "segment"), ("segmentation.py", "segment_many")],
     "object clouds (deproject, fuse, cluster)": [("object_clouds.py", "object_clouds")],
     "scene cloud + models": [("fusion.py", "fuse"), ("models.py", "object_model"),
                              ("models.py", "environment_model")],

@@ -8,6 +8,11 @@ import subprocess
 from pathlib import Path
 
 from dishwash.config import load_scenario
+from dishwash.learning.pipeline import learning_diagram
+from dishwash.recording.format import CameraInfo, RecordingMeta
+from dishwash.recording.reader import Recording
+from dishwash.recording.synth import HAND_PROMPT, LEVER_PROMPT, OUTLET_PROMPT
+from dishwash.vision.segmentation import ColorSegmenter
 from dishwash.world.demo_scene import DemoScene
 from dishwash.world.station import make_sim_station
 
@@ -15,13 +20,27 @@ log = logging.getLogger(__name__)
 DIAGRAMS_DIR = Path(__file__).resolve().parent.parent / "diagrams"
 
 
+def _learning(station) -> object:
+    """The learning Diagram for a recording of the station's cameras (the recording's frames
+    are not read to build it)."""
+    cameras = [CameraInfo(c.name, c.width, c.height, c.K, c.X_WC, c.depth_unit)
+               for c in station.camera_calibration()]
+    prompts = {"bowl": "a blue bowl", "lever": LEVER_PROMPT, "outlet": OUTLET_PROMPT,
+               "hand": HAND_PROMPT}
+    meta = RecordingMeta(30.0, 2, [0.0, 1 / 30], prompts, (0, 1))
+    rec = Recording(Path("recording"), cameras, meta, {}, "dishwash")
+    diagram, _ = learning_diagram(rec, ColorSegmenter(), prompts, 1 / 30)
+    return diagram
+
+
 def write_diagrams(out_dir: Path = DIAGRAMS_DIR) -> list[Path]:
     """Writes `<name>.dot` for each top-level Diagram (and `<name>.svg` where GraphViz's `dot`
     is installed). Returns the files written."""
     out_dir.mkdir(parents=True, exist_ok=True)
     scenario = load_scenario("lab")
-    diagrams = {"sim_station": make_sim_station(scenario=scenario),
-                "demo_scene": DemoScene(scenario)}
+    station = make_sim_station(scenario=scenario)
+    diagrams = {"sim_station": station, "demo_scene": DemoScene(scenario),
+                "learning": _learning(station)}
     written = []
     for name, diagram in diagrams.items():
         dot = out_dir / f"{name}.dot"

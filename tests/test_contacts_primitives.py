@@ -12,6 +12,7 @@ from dishwash.learning.contacts import (
     cloud_distance,
     contact_locations,
     drop_short_runs,
+    fill_held,
     hysteresis,
     intervals,
 )
@@ -29,7 +30,7 @@ def test_cloud_distance():
 def test_dual_threshold_ignores_flicker():
     # approach, flicker around 12-18 mm (between the thresholds), touch, leave with flicker
     d = np.array([50, 30, 18, 12, 16, 11, 8, 5, 5, 9, 12, 14, 11, 19, 25, 40, 18, 12]) / 1000
-    states = hysteresis(d)
+    states = hysteresis(d, make=0.010, brk=0.020)
     assert changes(states) == 2  # one contact
     assert states.tolist() == [False] * 6 + [True] * 8 + [False] * 4
     single = d < 0.015  # one threshold flickers
@@ -48,6 +49,14 @@ def test_forward_and_reverse_keep_fewer_changes():
         forward.tolist()
     unseen = np.array([5, np.nan, np.nan, 5, 30]) / 1000 * np.array([1, 1, 1, 1, 1])
     assert classify(unseen).tolist() == [True, True, True, True, False]
+
+
+def test_a_held_object_in_the_air_stays_held():
+    hand = np.array([1, 1, 0, 0, 1, 1, 0, 0, 1, 0, 0], bool)
+    support = np.array([1, 0, 0, 0, 0, 0, 1, 0, 0, 1, 1], bool)
+    # The first gap is in the air (filled); the second touches a support; after the last
+    # contact nothing is filled.
+    assert fill_held(hand, support).tolist() == [1, 1, 1, 1, 1, 1, 0, 0, 1, 0, 0]
 
 
 def test_one_frame_glitches_are_dropped():

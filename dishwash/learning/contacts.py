@@ -19,8 +19,9 @@ from scipy.spatial import cKDTree
 
 from dishwash.vision.fusion import Cloud
 
-MAKE = 0.010  # m: closer than this makes contact
-BREAK = 0.020  # m: farther than this breaks it
+MAKE = 0.008  # m: closer than this makes contact
+BREAK = 0.015  # m: farther than this breaks it
+FAR = 0.10  # m: distances beyond this are all just "apart" (inf)
 
 
 def cloud_distance(a: np.ndarray, b: np.ndarray) -> float:
@@ -86,6 +87,29 @@ def classify(distances: np.ndarray, make: float = MAKE, brk: float = BREAK,
     forward = drop_short_runs(hysteresis(d, make, brk), min_run)
     reverse = drop_short_runs(hysteresis(d[::-1], make, brk)[::-1], min_run)
     return reverse if changes(reverse) < changes(forward) else forward
+
+
+def fill_held(hand: np.ndarray, support: np.ndarray) -> np.ndarray:
+    """Hand contact kept through gaps during which the object touches no support: an object
+    in the air is held (a thin fork in the fist, or a cup turned to pour, can be hidden from
+    every camera for a moment, and its distance to the hand jumps)."""
+    out = np.asarray(hand, bool).copy()
+    support = np.asarray(support, bool)
+    on = np.flatnonzero(out)
+    if len(on) == 0:
+        return out
+    i = on[0]
+    while i < on[-1]:
+        if out[i]:
+            i += 1
+            continue
+        j = i
+        while not out[j]:
+            j += 1
+        if not support[i:j].any():
+            out[i:j] = True
+        i = j
+    return out
 
 
 def intervals(states: np.ndarray, times: np.ndarray) -> list[tuple[float, float]]:
@@ -156,12 +180,32 @@ def pair_distance(a: str, b: str, clouds: dict, static: dict, water: WaterCylind
     points = clouds[a].points
     if b == "water":
         return water.distance(points) if water is not None else np.nan
-    if b in static:
-        d, _ = static[b].tree_W.query(points, k=1)
+    if b in static:  # a big tree: stop looking farther than anything that matters
+        d, _ = static[b].tree_W.query(points, k=1, distance_upper_bound=FAR)
         return float(d.min())
     if b in clouds and len(clouds[b]):
         return cloud_distance(points, clouds[b].points)
     return np.nan
+
+
+class History:
+    """An append-only record: `append` returns a new History and copies share the entries.
+    Drake copies abstract state at every update; deep-copying a growing list each frame
+    would make a run quadratic in its length."""
+
+    __slots__ = ("entries",)
+
+    def __init__(self, entries: tuple = ()):
+        self.entries = tuple(entries)
+
+    def append(self, entry) -> History:
+        return History((*self.entries, entry))
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def __deepcopy__(self, memo) -> History:
+        return self  # never changed in place
 
 
 class ContactClassifier(LeafSystem):
@@ -198,9 +242,7 @@ class ContactClassifier(LeafSystem):
         self._clouds = self.DeclareAbstractInputPort("object_clouds", AbstractValue.Make({}))
         self._models = self.DeclareAbstractInputPort("models", AbstractValue.Make({}))
         self._poses = self.DeclareAbstractInputPort("poses", AbstractValue.Make({}))
-        self._history = self.DeclareAbstractState(AbstractValue.Make(
-            {"times": [], "distances": {p: [] for p in pairs}, "hand": [],
-             "locations": {p: [] for p in pairs if p[1] == "hand"}}))
+        self._history = self.DeclareAbstractState(AbstractValue.Make(History()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
         self.DeclareAbstractOutputPort("contacts", lambda: AbstractValue.Make({}), self._calc)
 
@@ -215,7 +257,6 @@ class ContactClassifier(LeafSystem):
                 model = models[name].cloud
                 clouds[name] = Cloud(est.X_WO.multiply(model.points.T).T, model.colors)
                 X_WO[name] = est.X_WO
-        old = context.get_abstract_state(self._history).get_value()
         water = None
         if "outlet" in clouds and len(clouds["outlet"]):
             water = WaterCylinder.from_outlet(clouds["outlet"].points)
@@ -225,20 +266,31 @@ class ContactClassifier(LeafSystem):
         centre = hand.points.mean(axis=0) if hand is not None and len(hand) else np.full(3, np.nan)
         d = {p: pair_distance(*p, clouds, static, water) for p in self._pairs}
         locations = {}
-        for (a, b), history in old["locations"].items():
-            here = np.zeros((0, 3))
-            if d[(a, b)] < self._brk and a in X_WO:
-                here = contact_locations(clouds[a].points, clouds[b].points, X_WO[a])
-            locations[(a, b)] = [*history, here]
-        new = {"times": [*old["times"], context.get_time()], "hand": [*old["hand"], centre],
-               "distances": {p: [*old["distances"][p], d[p]] for p in self._pairs},
-               "locations": locations}
-        state.get_mutable_abstract_state(self._history).set_value(new)
+        for a, b in self._pairs:
+            if b == "hand":
+                locations[(a, b)] = np.zeros((0, 3))
+                if d[(a, b)] < self._brk and a in X_WO:
+                    locations[(a, b)] = contact_locations(clouds[a].points, clouds[b].points,
+                                                          X_WO[a])
+        old = context.get_abstract_state(self._history).get_value()
+        state.get_mutable_abstract_state(self._history).set_value(old.append(
+            {"time": context.get_time(), "hand": centre, "distances": d,
+             "locations": locations}))
 
     def _calc(self, context, output) -> None:
-        h = context.get_abstract_state(self._history).get_value()
-        distances = {p: np.asarray(d, float) for p, d in h["distances"].items()}
+        h = context.get_abstract_state(self._history).get_value().entries
+        distances = {p: np.array([e["distances"][p] for e in h], float) for p in self._pairs}
         output.set_value({
-            "times": np.asarray(h["times"]), "hand": np.asarray(h["hand"]).reshape(-1, 3),
-            "distances": distances, "locations": h["locations"],
-            "pairs": {p: classify(d, self._make, self._brk) for p, d in distances.items()}})
+            "times": np.array([e["time"] for e in h]),
+            "hand": np.array([e["hand"] for e in h]).reshape(-1, 3),
+            "distances": distances,
+            "locations": {p: [e["locations"][p] for e in h] for p in self._pairs
+                          if p[1] == "hand"},
+            "pairs": self._classified(distances)})
+
+    def _classified(self, distances: dict) -> dict:
+        pairs = {p: classify(d, self._make, self._brk) for p, d in distances.items()}
+        for (a, b), states in pairs.items():
+            if b == "hand" and (a, "environment") in pairs:
+                pairs[(a, b)] = fill_held(states, pairs[(a, "environment")])
+        return pairs

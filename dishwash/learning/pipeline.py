@@ -48,6 +48,7 @@ log = logging.getLogger(__name__)
 FIXTURES = ("lever", "outlet")  # kitchen parts in the prompts: the hand or a dish touch them
 REQUIRED = ("hand", "lever", "outlet")
 SYMMETRIC_WORDS = ("bowl",)  # a bowl is symmetric about its z axis
+SMOOTH = 5  # px: each mask's depth is averaged over this window (vision.object_clouds)
 
 
 class LearningError(ValueError):
@@ -99,7 +100,8 @@ def learning_diagram(rec: Recording, segmenter, prompts: dict[str, str], period:
         segmenter, rec.camera_names, prompts))
     clouds = builder.AddNamedSystem("object_clouds", ObjectClouds(
         rec.cameras, mask_keys(prompts, segmenter.is_oracle), period, workspace,
-        stride=stride, anchors={"lever": "outlet"}, smooth={"hand": 5}))
+        stride=stride, anchors={"lever": "outlet"},
+        smooth={o: SMOOTH for o in prompts}))
     fusion = builder.AddNamedSystem("fusion", PointCloudFusion(
         rec.cameras, workspace, voxel=0.01, stride=2))
     models = builder.AddNamedSystem("models", ModelBuilder(
@@ -160,35 +162,47 @@ def _contact_set(contacts: dict, obj: str, t: float) -> list[str]:
                   if obj in (a, b) and s[i])
 
 
-def _locations_at(contacts: dict, obj: str, t: float, window: int = 3) -> np.ndarray:
-    """The hand's contact locations on `obj` (object frame) over the first `window` samples
-    from time t on, clustered again (the touch seen from a few frames)."""
+def contact_locations_over(contacts: dict, obj: str, start: float, end: float,
+                           support: float = 0.3, cluster: float = 0.015) -> np.ndarray:
+    """Where the hand holds `obj` (object frame) over a maintained contact: the per-frame
+    contact locations from `start` to `end`, clustered, keeping the clusters seen in at
+    least `support` of the frames (a held object's contact stays put in its own frame; the
+    frames just before the touch, when the fingers hover close, fall away)."""
     history = contacts.get("locations", {}).get((obj, "hand"))
     if not history:
         return np.zeros((0, 3))
-    i = int(np.searchsorted(contacts["times"], t - 1e-9))
-    found = [h for h in history[i:i + window] if len(h)]
-    if not found:
+    t = np.asarray(contacts["times"])
+    frames = [(k, h) for k, h in enumerate(history) if start - 1e-9 <= t[k] <= end + 1e-9]
+    points = [(k, p) for k, h in frames for p in h]
+    if not points:
         return np.zeros((0, 3))
-    points = np.vstack(found)
-    if len(points) == 1:
-        return points
-    labels = fcluster(linkage(points, "single"), 0.02, "distance")
-    return np.array([points[labels == k].mean(axis=0) for k in np.unique(labels)])
+    xyz = np.array([p for _, p in points])
+    labels = fcluster(linkage(xyz, "single"), cluster, "distance") if len(xyz) > 1 \
+        else np.ones(1, int)
+    out = []
+    for label in np.unique(labels):
+        members = labels == label
+        seen = {points[i][0] for i in np.flatnonzero(members)}
+        if len(seen) >= support * len(frames):
+            out.append(np.median(xyz[members], axis=0))
+    return np.array(out).reshape(-1, 3)
 
 
 def parameters(p: Primitive, traj: _Trajectory, references: dict[str, RigidTransform],
-               contacts: dict) -> dict:
+               contacts: dict, maintain: Primitive | None = None) -> dict:
     """The learned parameters of one primitive: the object's pose at its start and end, the
     contact set there; for make contact the contact locations (object frame); for maintain
     contact the pose relative to what the object touches at each contact change; for break
-    contact the final pose."""
+    contact the final pose. A make contact's locations are learned over the `maintain`
+    primitive that follows it."""
     X_start, X_end = traj.at(p.start), traj.at(p.end)
     out = {"X_WO_start": _matrix(X_start), "X_WO_end": _matrix(X_end),
            "contact_set_start": _contact_set(contacts, p.object, p.start),
            "contact_set_end": _contact_set(contacts, p.object, p.end)}
     if p.type == "make_contact":
-        out["contact_locations_O"] = _locations_at(contacts, p.object, p.end).round(4).tolist()
+        span = (maintain.start, maintain.end) if maintain is not None else (p.end, p.end)
+        out["contact_locations_O"] = contact_locations_over(
+            contacts, p.object, *span).round(4).tolist()
     if p.type == "maintain_contact":
         events = []
         for e in p.events:
@@ -259,10 +273,11 @@ def _worker():
 
 
 def learn(*, recording, out, segmenter: str = "color", gsam_weights=None, frame_step: int = 1,
-          stride: int = 1, overwrite: bool = False,
+          stride: int | None = None, overwrite: bool = False,
           progress: Callable[[int, int], None] | None = None) -> Learned:
     """Learns `recording` (a path) into the policy directory `out`; nothing is left at `out`
-    if it fails."""
+    if it fails. `stride` deprojects every n-th pixel (default: enough for about 320 pixels
+    across, finer than the 4 mm voxels the clouds are reduced to at the cameras' range)."""
     t0 = time.perf_counter()
     rec = open_recording(recording)
     prompts = dict(rec.meta.prompts)
@@ -275,6 +290,8 @@ def learn(*, recording, out, segmenter: str = "color", gsam_weights=None, frame_
     if stop >= rec.meta.frame_count:
         raise LearningError(f"{rec.root}: no frames after the empty scene (frames "
                             f"{start}..{stop - 1} of {rec.meta.frame_count})")
+    if stride is None:
+        stride = max(1, rec.cameras[0].width // 320)
     seconds: dict[str, float] = {}
     period = frame_step / rec.meta.fps
     diagram, systems = learning_diagram(rec, seg, prompts, period, stride)
@@ -320,7 +337,9 @@ def learn(*, recording, out, segmenter: str = "color", gsam_weights=None, frame_
         references = {"water": models["outlet"].X_WO, "outlet": models["outlet"].X_WO,
                       "environment": RigidTransform()}
         policy_prims = [{**p.to_json(), "parameters": parameters(
-            p, trajectories[p.object], references, contacts)} for p in primitives]
+            p, trajectories[p.object], references, contacts,
+            primitives[k + 1] if k + 1 < len(primitives) else None)}
+            for k, p in enumerate(primitives)]
         files = {name: job.result() for name, job in jobs.items()}
         seconds["meshes_wait"] = time.perf_counter() - t
         seconds["meshes_worker"] = sum(s for _, s in files.values())

@@ -35,14 +35,14 @@ class Primitive:
                 "end": round(self.end, 4), "events": self.events}
 
 
-def hand_speed(times: np.ndarray, centres: np.ndarray, window: float = 0.2) -> np.ndarray:
+def hand_speed(times: np.ndarray, centres: np.ndarray, window: float = 0.15) -> np.ndarray:
     """The hand's speed (m/s) from its centroids, by differences across `window` seconds
     (a cloud's centroid jitters from frame to frame); NaN where the hand is not seen."""
     times, centres = np.asarray(times, float), np.asarray(centres, float).reshape(-1, 3)
     speed = np.full(len(times), np.nan)
     if len(times) < 3:
         return speed
-    k = max(1, int(round(0.5 * window / np.median(np.diff(times)))))
+    k = max(1, int(np.floor(0.5 * window / np.median(np.diff(times)) + 0.5)))  # samples
     for i in range(len(times)):
         a, b = max(0, i - k), min(len(times) - 1, i + k)
         if b > a and np.isfinite(centres[a]).all() and np.isfinite(centres[b]).all():

@@ -158,6 +158,11 @@ class Model:
     def points_W(self) -> np.ndarray:
         return self.X_WO.multiply(self.cloud.points.T).T
 
+    def __deepcopy__(self, memo) -> Model:
+        # Immutable: Drake copies abstract values (states, outputs) often, and a copy would
+        # drop the cached KD-tree.
+        return self
+
     @cached_property
     def tree_W(self) -> cKDTree:
         """A KD-tree of the points in the world frame (for the static environment)."""
@@ -208,7 +213,8 @@ class ModelBuilder(LeafSystem):
         - models
 
     The environment is the fused scene `cloud` of the updates up to `environment_until` (the
-    empty-scene frames), without the objects' points; each object's model is its clouds (W)
+    empty-scene frames), without the points of the objects seen there (the lever, the
+    outlet: they have models of their own); each object's model is its clouds (W)
     of the updates up to `objects_until`, from the frames where it is seen whole: at least
     `clearance` from the `hand`'s cloud (before the hand reaches it). The first update at or
     after `objects_until` builds the models. `models` is {} before that, then {name: Model} for the
@@ -226,7 +232,7 @@ class ModelBuilder(LeafSystem):
         self._scene = self.DeclareAbstractInputPort("cloud", AbstractValue.Make(Cloud()))
         self._clouds = self.DeclareAbstractInputPort("object_clouds", AbstractValue.Make({}))
         self._state = self.DeclareAbstractState(AbstractValue.Make(
-            {"scene": [], "objects": {o: [] for o in objects}, "models": {}}))
+            {"scene": [], "in_scene": [], "objects": {o: [] for o in objects}, "models": {}}))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
         self.DeclareAbstractOutputPort(
             "models", lambda: AbstractValue.Make({}),
@@ -257,15 +263,16 @@ class ModelBuilder(LeafSystem):
         hand = clouds.get(self._hand)
         seen = {o: [*old["objects"][o], *([clouds[o]] if o in clouds and self._whole(
             clouds[o], hand) else [])] for o in self._objects}
-        scene = old["scene"]
+        scene, in_scene = old["scene"], old["in_scene"]
         if t <= self._env_until + 1e-9:
             scene = [*scene, self._scene.Eval(context)]
-        new = {"scene": scene, "objects": seen, "models": {}}
+            in_scene = [*in_scene, *(clouds[o] for o in self._objects if o in clouds)]
+        new = {"scene": scene, "in_scene": in_scene, "objects": seen, "models": {}}
         if t >= self._until - 1e-9:
             objects = {o: Cloud.concatenate(c) for o, c in seen.items()}
             models = {o: object_model(o, c) for o, c in objects.items() if len(c) >= self._min}
             models = {o: m for o, m in models.items() if len(m.cloud) >= self._min}
-            models["environment"] = environment_model(Cloud.concatenate(scene),
-                                                       list(objects.values()))
-            new = {"scene": [], "objects": {o: [] for o in self._objects}, "models": models}
+            models["environment"] = environment_model(Cloud.concatenate(scene), in_scene)
+            new = {"scene": [], "in_scene": [], "objects": {o: [] for o in self._objects},
+                   "models": models}
         state.get_mutable_abstract_state(self._state).set_value(new)

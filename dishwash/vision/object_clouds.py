@@ -12,7 +12,6 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import ImageDepth32F
-from scipy.cluster.hierarchy import fcluster, linkage
 
 from dishwash.recording.format import CameraInfo
 from dishwash.vision.fusion import Cloud, Workspace, depth_image_to_metres, fuse
@@ -20,18 +19,20 @@ from dishwash.vision.fusion import Cloud, Workspace, depth_image_to_metres, fuse
 CLUSTER_GAP = 0.03  # m between points of different clusters
 
 
-def clusters(cloud: Cloud, gap: float = CLUSTER_GAP, max_points: int = 3000) -> list[Cloud]:
-    """Single-linkage clusters of a cloud (largest first), on a subsample if it is big."""
+def clusters(cloud: Cloud, gap: float = CLUSTER_GAP, voxel: float = 0.01) -> list[Cloud]:
+    """Clusters of a cloud whose points are more than `gap` apart (largest first): Open3D's
+    DBSCAN with one point per core (single linkage cut at `gap`) on the cloud downsampled
+    to `voxel`, each point then taking its nearest sample's cluster."""
     if len(cloud) == 0:
         return []
-    idx = np.arange(len(cloud))
-    if len(cloud) > max_points:
-        idx = np.random.default_rng(0).choice(len(cloud), max_points, replace=False)
-    labels = fcluster(linkage(cloud.points[idx], "single"), gap, "distance") \
-        if len(idx) > 1 else np.ones(1, int)
+    coarse = cloud.to_open3d().voxel_down_sample(voxel) if len(cloud) > 200 else \
+        cloud.to_open3d()
+    samples = np.asarray(coarse.points)
+    labels = np.asarray(coarse.cluster_dbscan(eps=gap, min_points=1)) if len(samples) > 1 \
+        else np.zeros(1, int)
     from scipy.spatial import cKDTree
 
-    _, nearest = cKDTree(cloud.points[idx]).query(cloud.points)
+    _, nearest = cKDTree(samples).query(cloud.points)
     full = labels[nearest]
     out = [Cloud(cloud.points[full == k], cloud.colors[full == k]) for k in np.unique(full)]
     return sorted(out, key=len, reverse=True)

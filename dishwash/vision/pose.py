@@ -64,11 +64,28 @@ def global_alignment(model: Cloud, observed: Cloud, voxel: float = 0.005,
     return np.asarray(result.transformation)
 
 
+_TARGETS: dict[tuple[int, float], tuple[np.ndarray, o3d.geometry.PointCloud]] = {}
+
+
+def _target(model: Cloud, voxel: float) -> o3d.geometry.PointCloud:
+    """The model downsampled with normals, computed once per model cloud and voxel size (a
+    memo: models do not change while they are tracked)."""
+    key = (id(model.points), voxel)
+    hit = _TARGETS.get(key)
+    if hit is None or hit[0] is not model.points:
+        if len(_TARGETS) > 64:
+            _TARGETS.clear()
+        hit = (model.points, _with_normals(model.to_open3d().voxel_down_sample(voxel),
+                                           3 * voxel))
+        _TARGETS[key] = hit
+    return hit[1]
+
+
 def refine(model: Cloud, observed: Cloud, X_init: np.ndarray, threshold: float = 0.01,
            voxel: float = 0.003) -> tuple[np.ndarray, float, float]:
     """Point-to-plane ICP of the observed points onto the model. Returns (X_WO, fitness,
     rmse), fitness being the fraction of observed points matched."""
-    model_pcd = _with_normals(model.to_open3d().voxel_down_sample(voxel), 3 * voxel)
+    model_pcd = _target(model, voxel)
     obs = observed.to_open3d().voxel_down_sample(voxel)
     # Register the observation (source, in W) onto the model (target, in O): X_OW.
     result = REG.registration_icp(
@@ -104,8 +121,11 @@ def estimate_pose(model: Cloud, observed: Cloud, previous: PoseEstimate | None =
         starts = [centred, global_alignment(model, observed, voxel, seed)]
     best = None
     for X0 in starts:
-        X, _, _ = refine(model, observed, X0, 3 * threshold, voxel)
-        X, fitness, rmse = refine(model, observed, X, threshold, voxel / 2)
+        if tracked:  # a small step from the last frame: one pass
+            X, fitness, rmse = refine(model, observed, X0, 2 * threshold, voxel / 2)
+        else:
+            X, _, _ = refine(model, observed, X0, 3 * threshold, voxel)
+            X, fitness, rmse = refine(model, observed, X, threshold, voxel / 2)
         score = fitness - 0.02 * _angle(X[:3, :3], starts[0][:3, :3])
         if best is None or score > best[0]:
             best = (score, X, fitness, rmse)

@@ -80,12 +80,28 @@ class ColorSegmenter:
     is_oracle: bool = False
 
     def segment(self, rgb: np.ndarray, prompt: str, *, camera: str = "", frame: int = 0):
+        hsv = cv2.cvtColor(np.ascontiguousarray(rgb[:, :, :3]), cv2.COLOR_RGB2HSV)
+        return self._segment_hsv(hsv, prompt)
+
+    def segment_many(self, rgb: np.ndarray, prompts: dict[str, str], *, camera: str = "",
+                     frame: int = 0) -> dict[str, np.ndarray]:
+        """{name: mask} for several prompts: one colour conversion, one mask per colour."""
+        hsv = cv2.cvtColor(np.ascontiguousarray(rgb[:, :, :3]), cv2.COLOR_RGB2HSV)
+        by_word: dict[str | None, np.ndarray] = {}
+        out = {}
+        for name, prompt in prompts.items():
+            word = color_word(prompt)
+            if word not in by_word:
+                by_word[word] = self._segment_hsv(hsv, prompt)
+            out[name] = by_word[word]
+        return out
+
+    def _segment_hsv(self, hsv: np.ndarray, prompt: str) -> np.ndarray:
         word = color_word(prompt)
         if word is None:
             raise SegmenterError(
                 f"prompt {prompt!r} names no colour the colour segmenter knows "
                 f"(known: {', '.join(COLORS)}, or a hand); use --segmenter label or gsam")
-        hsv = cv2.cvtColor(np.ascontiguousarray(rgb[:, :, :3]), cv2.COLOR_RGB2HSV)
         mask = np.zeros(hsv.shape[:2], bool)
         for lo, hi in SKIN if word == "skin" else COLORS[word]:
             mask |= cv2.inRange(hsv, np.array(lo, np.uint8), np.array(hi, np.uint8)) > 0
@@ -247,9 +263,13 @@ class SegmenterSystem(LeafSystem):
     def _calc(self, context, output) -> None:
         frame = int(self._frame.Eval(context)[0])
         out = {}
+        many = getattr(self._segmenter, "segment_many", None)
         for cam in self._cameras:
-            rgb = np.array(self._rgb[cam].Eval(context).data)
-            out[cam] = {obj: self._segmenter.segment(rgb, prompt, camera=cam, frame=frame)
-                        for obj, prompt in self._prompts.items()}
+            rgb = self._rgb[cam].Eval(context).data
+            if many is not None:
+                out[cam] = many(rgb, self._prompts, camera=cam, frame=frame)
+            else:
+                out[cam] = {obj: self._segmenter.segment(rgb, prompt, camera=cam, frame=frame)
+                            for obj, prompt in self._prompts.items()}
         out["oracle"] = self._segmenter.is_oracle
         output.set_value(out)
