@@ -184,3 +184,10 @@ def test_cli_learn_error_is_a_message(learn_demo, tmp_path, capsys):
     assert main(["learn", str(rec), "--out", str(tmp_path / "policy")]) == 2
     err = capsys.readouterr().err
     assert "prompts.plate" in err and "Traceback" not in err
+
+
+def test_cli_learn_without_grounded_sam_weights(learn_demo, tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("DISHWASH_GSAM_WEIGHTS", raising=False)
+    out = tmp_path / "policy"
+    assert main(["learn", str(learn_demo), "--out", str(out), "--segmenter", "gsam"]) == 2
+    assert "weights" in capsys.readouterr().err and not out.exists()

@@ -220,6 +220,12 @@ def parameters(p: Primitive, traj: _Trajectory, references: dict[str, RigidTrans
 TRACK_FILE = "track.json"  # beside policy.json: what was estimated at every frame
 
 
+def _json_array(a, decimals: int) -> list:
+    """A float array as nested lists, NaN (unknown) as null."""
+    a = np.round(np.asarray(a, float), decimals)
+    return np.where(np.isfinite(a), a, None).tolist()
+
+
 def _write_track(path: Path, trajectories: dict[str, _Trajectory], contacts: dict,
                  fitness: dict[str, list[float]]) -> None:
     """The pose of each object and the contact timeline at every frame, for scoring and
@@ -228,12 +234,12 @@ def _write_track(path: Path, trajectories: dict[str, _Trajectory], contacts: dic
         "poses": {o: {"t": [round(t, 5) for t in tr.times],
                       "X_WO": [_matrix(X) for X in tr.poses], "fitness": fitness.get(o, [])}
                   for o, tr in trajectories.items()},
-        "contacts": {"t": np.round(contacts["times"], 5).tolist(),
+        "contacts": {"t": _json_array(contacts["times"], 5),
                      "pairs": {f"{a}|{b}": s.astype(int).tolist()
                                for (a, b), s in contacts["pairs"].items()},
-                     "distances": {f"{a}|{b}": np.round(d, 4).tolist()
+                     "distances": {f"{a}|{b}": _json_array(d, 4)
                                    for (a, b), d in contacts["distances"].items()},
-                     "hand": np.round(contacts["hand"], 4).tolist()}}).replace("NaN", "null"))
+                     "hand": _json_array(contacts["hand"], 4)}}))
 
 
 def _check_prompts(rec: Recording, seg, prompts: dict[str, str]) -> None:

@@ -8,7 +8,8 @@
   true pose then), and every later estimate is scored through that fixed X_OD.
 - `contact_location_error_m`: for each make-contact, the distance from each true touch point
   (`ground_truth/contacts.json`) to the nearest learned contact location, both in the
-  object's true frame; the mean and the largest.
+  object's true frame (for an object symmetric about z, in radius and height: the angle
+  about the axis is not defined); the mean and the largest.
 - a contact timeline plot (PNG), like the paper's Fig. 4 top row: for each pair, the
   estimated contact intervals over the true ones, with the primitive boundaries.
 """
@@ -77,9 +78,18 @@ def _add_s_series(track: dict, frames: list[dict], dish: str, key: str, X_WO_mod
     return out
 
 
-def _location_errors(policy: dict, truth: list[dict], frames: list[dict]) -> list[float]:
+def _radius_height(p_D: np.ndarray) -> np.ndarray:
+    return np.column_stack([np.linalg.norm(p_D[:, :2], axis=1), p_D[:, 2]])
+
+
+def _location_errors(policy: dict, truth: list[dict]) -> list[float]:
     """Per true touch point, the distance to the nearest learned location (m)."""
     makes = [p for p in policy["primitives"] if p["type"] == "make_contact"]
+    # Where each object's true frame D was when its model was built: an object does not
+    # move before it is first touched, so its first touch's pose.
+    X_WD_model = {}
+    for true in truth:
+        X_WD_model.setdefault(true["object"], _X(true["X_WO"]))
     errors = []
     for learned, true in zip(makes, truth, strict=False):
         if learned["object"] != true["object"] or not true["locations_O"]:
@@ -91,10 +101,13 @@ def _location_errors(policy: dict, truth: list[dict], frames: list[dict]) -> lis
             continue
         # Learned locations are in the model frame O; the truth in the body frame D.
         X_WO_model = _X(policy["objects"][true["object"]]["X_WO_model"])
-        X_WD = _X(true["X_WO"])  # the object has not moved before it is first touched
-        X_DO = X_WD.inverse().multiply(X_WO_model)
+        X_DO = X_WD_model[true["object"]].inverse().multiply(X_WO_model)
         found_D = X_DO.multiply(found.T).T
-        for p in np.asarray(true["locations_O"], float):
+        true_D = np.asarray(true["locations_O"], float)
+        if policy["objects"][true["object"]]["symmetry"] == "z":
+            # No angle about the axis is defined (nor learned): compare radius and height.
+            found_D, true_D = _radius_height(found_D), _radius_height(true_D)
+        for p in true_D:
             errors.append(float(np.min(np.linalg.norm(found_D - p, axis=1))))
     return errors
 
@@ -154,7 +167,7 @@ def score_learning(*, policy_path, recording, plot: Path | None = None) -> dict:
     adds = _add_s_series(track, frames, dish, key, policy["objects"][dish]["X_WO_model"]) \
         if dish in policy["objects"] else []
     contacts_truth = root / "ground_truth" / "contacts.json"
-    loc = _location_errors(policy, json.loads(contacts_truth.read_text()), frames) \
+    loc = _location_errors(policy, json.loads(contacts_truth.read_text())) \
         if contacts_truth.is_file() else []
     result = {
         "sequence_match": match,
