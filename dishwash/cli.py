@@ -39,10 +39,13 @@ def _diagrams(args) -> dict:
 
 
 def _bench(args) -> dict:
-    from dishwash.bench import bench_station, station_once
+    from dishwash.bench import bench_learn, bench_station, station_once
 
-    if args.what != "station":
-        raise SystemExit(f"unknown benchmark {args.what!r}; valid: station")
+    if args.what == "learn":
+        if not args.recording:
+            raise ValueError("bench learn needs a recording: dishwash bench learn REC")
+        return bench_learn(recording=args.recording, runs=args.runs, segmenter=args.segmenter,
+                           frame_step=args.frame_step, profile=not args.no_profile)
     if args.once:
         return station_once(scenario_name=args.scenario, sim_seconds=args.sim_seconds,
                             frames=args.frames)

@@ -42,3 +42,8 @@ def test_console_script_entry_point():
     result = subprocess.run([sys.executable, "-m", "dishwash.cli", "--help"],
                             capture_output=True, text=True, check=True)
     assert "scene" in result.stdout and "diagrams" in result.stdout
+
+
+def test_bench_learn_needs_a_recording(capsys):
+    assert main(["bench", "learn"]) == 2
+    assert "needs a recording" in capsys.readouterr().err

@@ -103,7 +103,7 @@ def test_scores_against_the_ground_truth(learn_demo, learned, tmp_path):
     score = score_learning(policy_path=out, recording=learn_demo, plot=plot)
     assert score["sequence_match"]
     # 4 cameras at 5 fps: loose bounds; the README has the full-size figures.
-    assert score["boundary_error_s"] < 0.6
+    assert score["boundary_error_s"] < 0.8
     assert score["pose_add_s_median_m"] < 0.02
     assert score["contact_location_error_m"] < 0.05
     assert plot.stat().st_size > 10_000

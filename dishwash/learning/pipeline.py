@@ -48,7 +48,10 @@ log = logging.getLogger(__name__)
 FIXTURES = ("lever", "outlet")  # kitchen parts in the prompts: the hand or a dish touch them
 REQUIRED = ("hand", "lever", "outlet")
 SYMMETRIC_WORDS = ("bowl",)  # a bowl is symmetric about its z axis
-SMOOTH = 5  # px: each mask's depth is averaged over this window (vision.object_clouds)
+# px: each object's masked depth is averaged over this window (vision.object_clouds); the
+# hand keeps the raw depth of its thin parts, which the average leaves out: a fingertip on
+# the lever is two or three pixels wide in some views.
+SMOOTH = 5
 
 
 class LearningError(ValueError):
@@ -101,7 +104,7 @@ def learning_diagram(rec: Recording, segmenter, prompts: dict[str, str], period:
     clouds = builder.AddNamedSystem("object_clouds", ObjectClouds(
         rec.cameras, mask_keys(prompts, segmenter.is_oracle), period, workspace,
         stride=stride, anchors={"lever": "outlet"},
-        smooth={o: SMOOTH for o in prompts}))
+        smooth={o: SMOOTH for o in prompts}, thin_objects=("hand",)))
     fusion = builder.AddNamedSystem("fusion", PointCloudFusion(
         rec.cameras, workspace, voxel=0.01, stride=2))
     models = builder.AddNamedSystem("models", ModelBuilder(

@@ -59,12 +59,13 @@ def split_shared(cloud: Cloud, names: list[str], last: dict[str, np.ndarray],
 
 
 def smooth_depth(depth_m: np.ndarray, mask: np.ndarray, window: int = 5,
-                 outlier: float = 0.02) -> np.ndarray:
+                 outlier: float = 0.02, keep_thin: bool = False) -> np.ndarray:
     """The depth averaged over each pixel's `window` x `window` neighbours inside the same
     mask (normalized convolution: the background never bleeds into an object), twice: the
     second pass leaves out neighbours more than `outlier` metres from the first mean (mixed
     pixels at the silhouette). Depth-sensor noise is independent from pixel to pixel, so
-    this divides it by up to `window`; 0 outside the mask or where nothing is left."""
+    this divides it by up to `window`; 0 outside the mask or where too little is left, unless
+    `keep_thin`: there the raw depth stays (a fingertip two pixels wide)."""
     valid = mask & (depth_m > 0)
     out = np.zeros_like(depth_m, dtype=np.float32)
     if not valid.any():
@@ -79,6 +80,9 @@ def smooth_depth(depth_m: np.ndarray, mask: np.ndarray, window: int = 5,
     mean2 = cv2.boxFilter(d * inlier, -1, k, normalize=False) / np.maximum(total, 1e-6)
     keep = valid & (total >= 0.25 * window * window)
     out[keep] = mean2[keep]
+    if keep_thin:
+        thin = valid & ~keep
+        out[thin] = d[thin]
     return out
 
 
@@ -86,13 +90,14 @@ def object_clouds(depths: dict[str, np.ndarray], cameras: list[CameraInfo],
                   masks: dict[str, dict[str, np.ndarray]], colors: dict[str, str],
                   last: dict[str, np.ndarray], workspace: Workspace, voxel: float = 0.004,
                   stride: int = 1, anchors: dict[str, str] | None = None,
-                  smooth: dict[str, int] | None = None) -> dict[str, Cloud]:
+                  smooth: dict[str, int] | None = None,
+                  thin_objects: tuple[str, ...] = ()) -> dict[str, Cloud]:
     """{object: Cloud in W}; `colors` maps each object to its mask's key (its colour word),
     so objects sharing one are split in 3D. `anchors` maps an object to another whose
     position stands in for its own until it has been seen (the lever is on the faucet, by
     the outlet); objects with no anchor and no past take the largest clusters left. `smooth`
     maps objects to a window over which their masked depth is first averaged
-    (`smooth_depth`)."""
+    (`smooth_depth`); `thin_objects` keep their thin parts' raw depth."""
     anchors = anchors or {}
     by_key: dict[str, list[str]] = {}
     for obj, key in colors.items():
@@ -107,10 +112,12 @@ def object_clouds(depths: dict[str, np.ndarray], cameras: list[CameraInfo],
                 if o not in last and a in out and len(out[a]):
                     last[o] = out[a].points.mean(axis=0)
         window = max((smooth or {}).get(o, 0) for o in objs)
+        thin = any(o in (thin_objects or ()) for o in objs)
         views = []
         for c in cameras:
             mask = masks[c.name][objs[0]]
-            depth = smooth_depth(depths[c.name], mask, window) if window > 1 else depths[c.name]
+            depth = smooth_depth(depths[c.name], mask, window, keep_thin=thin) \
+                if window > 1 else depths[c.name]
             views.append((depth, c.K, c.X_WC, None, mask, stride))
         cloud = fuse(views, workspace, voxel)
         if len(objs) == 1:
@@ -148,9 +155,10 @@ class ObjectClouds(LeafSystem):
                  workspace: Workspace | None = None, voxel: float = 0.004, stride: int = 1,
                  initial: dict[str, np.ndarray] | None = None,
                  static: dict[str, Cloud] | None = None, anchors: dict[str, str] | None = None,
-                 smooth: dict[str, int] | None = None):
+                 smooth: dict[str, int] | None = None, thin_objects: tuple[str, ...] = ()):
         super().__init__()
         self._anchors, self._smooth = dict(anchors or {}), dict(smooth or {})
+        self._thin = tuple(thin_objects)
         self._static = dict(static or {})  # e.g. the environment, passed through
         self._cameras, self._colors = cameras, colors
         self._workspace, self._voxel, self._stride = workspace or Workspace(), voxel, stride
@@ -169,7 +177,7 @@ class ObjectClouds(LeafSystem):
         last = context.get_abstract_state(self._last).get_value()
         return object_clouds(depths, self._cameras, masks, self._colors, last,
                              self._workspace, self._voxel, self._stride, self._anchors,
-                             self._smooth)
+                             self._smooth, self._thin)
 
     def _calc(self, context, output) -> None:
         output.set_value({**self._static, **self._clouds(context)})

@@ -55,12 +55,14 @@ def global_alignment(model: Cloud, observed: Cloud, voxel: float = 0.005,
     o3d.utility.random.seed(seed)
     src = _with_normals(model.to_open3d().voxel_down_sample(voxel), 2 * voxel)
     dst = _with_normals(observed.to_open3d().voxel_down_sample(voxel), 2 * voxel)
-    result = REG.registration_ransac_based_on_feature_matching(
-        src, dst, _fpfh(src, voxel), _fpfh(dst, voxel), True, 1.5 * voxel,
-        REG.TransformationEstimationPointToPoint(False), 3,
-        [REG.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-         REG.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
-        REG.RANSACConvergenceCriteria(50000, 0.999))
+    # Quiet: Open3D prints its warnings on stdout, where `--json` output goes.
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        result = REG.registration_ransac_based_on_feature_matching(
+            src, dst, _fpfh(src, voxel), _fpfh(dst, voxel), True, 1.5 * voxel,
+            REG.TransformationEstimationPointToPoint(False), 3,
+            [REG.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+             REG.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+            REG.RANSACConvergenceCriteria(50000, 0.999))
     return np.asarray(result.transformation)
 
 
