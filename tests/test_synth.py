@@ -178,3 +178,17 @@ def test_cli_demo_inspect_preview(tmp_path, capsys):
     assert main(["demo", "--out", str(out), "--cameras", "1", "--fps", "1", "--width", "32",
                  "--height", "24"]) == 2
     assert "already exists" in capsys.readouterr().err
+
+
+def test_contact_truth_is_on_the_touched_surface(bowl_demo):
+    """Where the hand touches at each make contact, from SceneGraph's witness points: on the
+    lever's handle, and on the bowl's wall near its rim."""
+    from dishwash.world.dishes import get_dish
+
+    truth = _gt(bowl_demo, "contacts.json")
+    assert [c["object"] for c in truth] == ["lever", "bowl", "lever"]
+    spec = get_dish("blue_bowl")
+    for p in truth[1]["locations_O"]:
+        assert 0.6 * spec.radius < np.hypot(p[0], p[1]) < spec.radius + 0.005
+        assert 0.0 < p[2] < spec.height + 0.005
+    assert all(len(c["locations_O"]) >= 1 for c in truth)

@@ -337,6 +337,9 @@ def learn(*, recording, out, segmenter: str = "color", gsam_weights=None, frame_
                     fitness.setdefault(o, []).append(est.fitness)
             if progress:
                 progress(n + 1, len(frames))
+        if not models:
+            raise LearningError(f"{rec.root}: the recording ends ({rec.meta.duration_s:.2f} s) "
+                                "before the objects' models are built")
         seconds["tracking"] = time.perf_counter() - t
         t = time.perf_counter()
         contacts = systems["contacts"].get_output_port().Eval(sys_ctx["contacts"])
