@@ -151,12 +151,12 @@ def _summary(command: str, result: dict) -> str:
                 + "\n  ".join(result["primitives"])
                 + f"\npose fitness (median): {fit}\ntime: {stages}")
     if command == "score-learning":
-        def fmt(key, unit, scale=1.0):
+        def fmt(key, unit, scale=1.0, digits=1):
             v = result[key]
-            return "n/a" if v is None else f"{v * scale:.1f} {unit}"
+            return "n/a" if v is None else f"{v * scale:.{digits}f} {unit}"
         return (f"sequence match: {result['sequence_match']} ({result['primitives_found']} "
                 f"found, {result['primitives_true']} true); boundary error "
-                f"{fmt('boundary_error_s', 's', 1)}; ADD-S median "
+                f"{fmt('boundary_error_s', 's', 1, 3)}; ADD-S median "
                 f"{fmt('pose_add_s_median_m', 'mm', 1e3)}, p95 "
                 f"{fmt('pose_add_s_p95_m', 'mm', 1e3)}; contact location error "
                 f"{fmt('contact_location_error_m', 'mm', 1e3)}; plot {result.get('plot')}")
