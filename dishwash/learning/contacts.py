@@ -126,6 +126,13 @@ def intervals(states: np.ndarray, times: np.ndarray) -> list[tuple[float, float]
     return out
 
 
+def single_linkage(points: np.ndarray, gap: float) -> np.ndarray:
+    """Cluster labels of points (N x 3, N >= 1): single linkage cut at `gap` metres."""
+    if len(points) == 1:
+        return np.ones(1, int)
+    return fcluster(linkage(points, "single"), gap, "distance")
+
+
 def contact_locations(object_points_W: np.ndarray, hand_points_W: np.ndarray,
                       X_WO: RigidTransform, radius: float = 0.015,
                       cluster_distance: float = 0.02) -> np.ndarray:
@@ -137,11 +144,8 @@ def contact_locations(object_points_W: np.ndarray, hand_points_W: np.ndarray,
     near = object_points_W[d < radius]
     if len(near) == 0:
         return np.zeros((0, 3))
-    if len(near) == 1:
-        centres = near
-    else:
-        labels = fcluster(linkage(near, "single"), cluster_distance, "distance")
-        centres = np.array([near[labels == k].mean(axis=0) for k in np.unique(labels)])
+    labels = single_linkage(near, cluster_distance)
+    centres = np.array([near[labels == k].mean(axis=0) for k in np.unique(labels)])
     return X_WO.inverse().multiply(centres.T).T
 
 

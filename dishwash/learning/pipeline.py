@@ -17,7 +17,6 @@ final pose at break contact), atomically with the models.
 from __future__ import annotations
 
 import json
-import logging
 import multiprocessing
 import time
 from collections.abc import Callable
@@ -30,10 +29,9 @@ import numpy as np
 from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
-from scipy.cluster.hierarchy import fcluster, linkage
 
 from dishwash.fileio import atomic_write
-from dishwash.learning.contacts import ContactClassifier
+from dishwash.learning.contacts import ContactClassifier, single_linkage
 from dishwash.learning.policy import PolicyWriter
 from dishwash.learning.primitives import Primitive, PrimitiveSequencer
 from dishwash.recording.reader import Recording, open_recording
@@ -44,7 +42,6 @@ from dishwash.vision.player import RecordingPlayer
 from dishwash.vision.pose import IcpPoseEstimator
 from dishwash.vision.segmentation import SegmenterSystem, color_word, make_segmenter
 
-log = logging.getLogger(__name__)
 FIXTURES = ("lever", "outlet")  # kitchen parts in the prompts: the hand or a dish touch them
 REQUIRED = ("hand", "lever", "outlet")
 SYMMETRIC_WORDS = ("bowl",)  # a bowl is symmetric about its z axis
@@ -64,7 +61,6 @@ class Learned:
     policy: dict
     fitness: dict[str, float]  # median ICP fitness per object
     seconds: dict[str, float] = field(default_factory=dict)
-    poses: dict[str, list] = field(default_factory=dict)  # object -> [(t, X_WO 4x4)]
 
     def summary(self) -> dict:
         return {"policy": str(self.policy_dir),
@@ -180,8 +176,7 @@ def contact_locations_over(contacts: dict, obj: str, start: float, end: float,
     if not points:
         return np.zeros((0, 3))
     xyz = np.array([p for _, p in points])
-    labels = fcluster(linkage(xyz, "single"), cluster, "distance") if len(xyz) > 1 \
-        else np.ones(1, int)
+    labels = single_linkage(xyz, cluster)
     out = []
     for label in np.unique(labels):
         members = labels == label
@@ -377,7 +372,4 @@ def learn(*, recording, out, segmenter: str = "color", gsam_weights=None, frame_
         }
         path = writer.commit(policy)
     seconds["total"] = time.perf_counter() - t0
-    return Learned(path, policy, {o: float(np.median(f)) for o, f in fitness.items()}, seconds,
-                   {o: [(tt, X.GetAsMatrix4().tolist()) for tt, X in zip(tr.times, tr.poses,
-                                                                        strict=True)]
-                    for o, tr in trajectories.items()})
+    return Learned(path, policy, {o: float(np.median(f)) for o, f in fitness.items()}, seconds)

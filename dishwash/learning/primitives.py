@@ -50,15 +50,15 @@ def hand_speed(times: np.ndarray, centres: np.ndarray, window: float = 0.15) -> 
     return speed
 
 
-def _split_time(t0: float, t1: float, times: np.ndarray, hand_speed: np.ndarray | None,
-                default: float | None = None) -> float:
-    """Where the free time between t0 and t1 divides: the hand's slowest moment, else
-    `default` (the middle if None)."""
+def _split_time(t0: float, t1: float, times: np.ndarray, hand_speed: np.ndarray | None
+                ) -> float:
+    """Where the free time between t0 and t1 divides: the hand's slowest moment, else the
+    middle."""
     if hand_speed is not None:
         inside = (times > t0) & (times < t1) & np.isfinite(hand_speed)
         if inside.any():
             return float(times[inside][np.argmin(hand_speed[inside])])
-    return 0.5 * (t0 + t1) if default is None else default
+    return 0.5 * (t0 + t1)
 
 
 STILL = 0.08  # m/s: slower than this, the hand is at rest

@@ -61,9 +61,7 @@ def true_contacts(frames: list[dict], pairs: list[tuple[str, str]]) -> dict:
 
 def _add_s_series(track: dict, frames: list[dict], dish: str, key: str, X_WO_model) -> list:
     """ADD-S of every tracked estimate of the dish."""
-    mesh = profile_mesh(get_dish(key))
-    points = mesh.sample(2000, seed=0) if hasattr(mesh, "sample") else mesh.vertices
-    points = np.asarray(points)
+    points = np.asarray(profile_mesh(get_dish(key)).sample(2000, seed=0))
     poses = track["poses"].get(dish)
     if not poses or not poses["t"]:
         return []

@@ -68,6 +68,14 @@ def _pose(X) -> list | None:
     return None if X is None else np.round(X.GetAsMatrix4(), 7).tolist()
 
 
+def _set_scene(scene: DemoScene, context, state) -> None:
+    """Puts the hand, the dishes and the lever where the script's state has them."""
+    scene.set_hand(context, state.X_WH, state.grip)
+    for name, X in state.dishes.items():
+        scene.set_dish(context, name, X)
+    scene.set_lever(context, state.lever)
+
+
 def contact_truth(scene: DemoScene, script, cluster: float = 0.02) -> list[dict]:
     """For each make-contact primitive of the script, where the hand touches the object when
     it makes contact: the centres of the clusters of touch points, in the object's frame
@@ -80,11 +88,7 @@ def contact_truth(scene: DemoScene, script, cluster: float = 0.02) -> list[dict]
         if prim["type"] != "make_contact":
             continue
         t = prim["end"] + 1e-3
-        state = script.state(t)
-        scene.set_hand(context, state.X_WH, state.grip)
-        for name, X in state.dishes.items():
-            scene.set_dish(context, name, X)
-        scene.set_lever(context, state.lever)
+        _set_scene(scene, context, script.state(t))
         p_W = scene.touch_points(context, prim["object"], "hand", distance=0.01)
         if len(p_W) > 1:
             labels = fcluster(linkage(p_W, "single"), cluster, "distance")
@@ -120,10 +124,7 @@ def synthesize_demo(*, scenario: Scenario, task: str, out: Path,
         for i in range(frames):
             t = i / fps
             state = script.state(t)
-            scene.set_hand(context, state.X_WH, state.grip)
-            for name, X in state.dishes.items():
-                scene.set_dish(context, name, X)
-            scene.set_lever(context, state.lever)
+            _set_scene(scene, context, state)
             wash = scene.wash(context, 1.0 / fps)
             images = {}
             for name in names:

@@ -153,7 +153,6 @@ class ObjectClouds(LeafSystem):
 
     def __init__(self, cameras: list[CameraInfo], colors: dict[str, str], period: float,
                  workspace: Workspace | None = None, voxel: float = 0.004, stride: int = 1,
-                 initial: dict[str, np.ndarray] | None = None,
                  static: dict[str, Cloud] | None = None, anchors: dict[str, str] | None = None,
                  smooth: dict[str, int] | None = None, thin_objects: tuple[str, ...] = ()):
         super().__init__()
@@ -165,7 +164,7 @@ class ObjectClouds(LeafSystem):
         self._depth = {c.name: self.DeclareAbstractInputPort(
             f"{c.name}.depth_image", AbstractValue.Make(ImageDepth32F())) for c in cameras}
         self._masks = self.DeclareAbstractInputPort("masks", AbstractValue.Make({}))
-        self._last = self.DeclareAbstractState(AbstractValue.Make(dict(initial or {})))
+        self._last = self.DeclareAbstractState(AbstractValue.Make({}))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
         self.DeclareAbstractOutputPort("object_clouds", lambda: AbstractValue.Make({}),
                                        self._calc)

@@ -139,22 +139,16 @@ class DemoScene(WorldFacts, Diagram):
     def contacts(self, context) -> set[tuple[str, str]]:
         """Pairs (sorted names) closer than CONTACT_DISTANCE: the hand, the dishes, the lever
         and the kitchen's parts; a dish in the stream touches 'water'."""
-        w = self._world
-        query = w.scene_graph.get_query_output_port().Eval(
-            w.scene_graph.GetMyContextFromRoot(context))
-        inspector = query.inspector()
-        plant = w.plant
         pairs = set()
-        for p in query.ComputeSignedDistancePairwiseClosestPoints(CONTACT_DISTANCE):
-            a = self._owner(plant, inspector, p.id_A)
-            b = self._owner(plant, inspector, p.id_B)
+        for a, b, _, _ in self._close_pairs(context, CONTACT_DISTANCE):
             if a != b and not (a in KITCHEN_PARTS and b in KITCHEN_PARTS):
                 pairs.add(tuple(sorted((a, b))))
         if self.water_running(context):
+            plant = self._world.plant
             pc = self._plant_context(context)
             for name, scene in self._dish_rays.items():
                 X = plant.EvalBodyPoseInWorld(pc, plant.GetBodyByName(name))
-                if _stream_hits(scene, X, w.kitchen):
+                if _stream_hits(scene, X, self._world.kitchen):
                     pairs.add(tuple(sorted((name, "water"))))
         return pairs
 
@@ -162,19 +156,24 @@ class DemoScene(WorldFacts, Diagram):
                      distance: float = CONTACT_DISTANCE) -> np.ndarray:
         """Where `a` touches `b`: the witness points on `a` (world frame, N x 3) of the
         geometry pairs of the two closer than `distance`."""
+        points = []
+        for owner_A, owner_B, p, query in self._close_pairs(context, distance):
+            if (owner_A, owner_B) == (a, b):
+                points.append(query.GetPoseInWorld(p.id_A).multiply(p.p_ACa))
+            elif (owner_A, owner_B) == (b, a):
+                points.append(query.GetPoseInWorld(p.id_B).multiply(p.p_BCb))
+        return np.array(points).reshape(-1, 3)
+
+    def _close_pairs(self, context, distance: float):
+        """(owner of A, owner of B, SignedDistancePair, query object) for every geometry
+        pair closer than `distance`."""
         w = self._world
         query = w.scene_graph.get_query_output_port().Eval(
             w.scene_graph.GetMyContextFromRoot(context))
         inspector = query.inspector()
-        points = []
         for p in query.ComputeSignedDistancePairwiseClosestPoints(distance):
-            owners = (self._owner(w.plant, inspector, p.id_A),
-                      self._owner(w.plant, inspector, p.id_B))
-            if owners == (a, b):
-                points.append(query.GetPoseInWorld(p.id_A).multiply(p.p_ACa))
-            elif owners == (b, a):
-                points.append(query.GetPoseInWorld(p.id_B).multiply(p.p_BCb))
-        return np.array(points).reshape(-1, 3)
+            yield (self._owner(w.plant, inspector, p.id_A),
+                   self._owner(w.plant, inspector, p.id_B), p, query)
 
     def _owner(self, plant, inspector, geometry_id) -> str:
         body = plant.GetBodyFromFrameId(inspector.GetFrameId(geometry_id))
