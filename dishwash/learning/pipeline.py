@@ -34,6 +34,7 @@ from dishwash.fileio import atomic_write
 from dishwash.learning.contacts import ContactClassifier, single_linkage
 from dishwash.learning.policy import PolicyWriter
 from dishwash.learning.primitives import Primitive, PrimitiveSequencer
+from dishwash.learning.waypoints import waypoints
 from dishwash.recording.reader import Recording, open_recording
 from dishwash.vision.fusion import PointCloudFusion, Workspace
 from dishwash.vision.models import Model, ModelBuilder, ModelFiles, build_meshes
@@ -68,6 +69,11 @@ class Learned:
                                for p in self.policy["primitives"]],
                 "pose_fitness": {o: round(f, 3) for o, f in self.fitness.items()},
                 "seconds": {k: round(v, 2) for k, v in self.seconds.items()}}
+
+
+def symmetry(prompt: str) -> str:
+    """"z" for an object symmetric about its z axis (a bowl), else "none"."""
+    return "z" if any(w in prompt for w in SYMMETRIC_WORDS) else "none"
 
 
 def mask_keys(prompts: dict[str, str], oracle: bool) -> dict[str, str]:
@@ -187,12 +193,13 @@ def contact_locations_over(contacts: dict, obj: str, start: float, end: float,
 
 
 def parameters(p: Primitive, traj: _Trajectory, references: dict[str, RigidTransform],
-               contacts: dict, maintain: Primitive | None = None) -> dict:
+               contacts: dict, maintain: Primitive | None = None,
+               symmetric: bool = False) -> dict:
     """The learned parameters of one primitive: the object's pose at its start and end, the
     contact set there; for make contact the contact locations (object frame); for maintain
-    contact the pose relative to what the object touches at each contact change; for break
-    contact the final pose. A make contact's locations are learned over the `maintain`
-    primitive that follows it."""
+    contact the pose relative to what the object touches at each contact change and the
+    timed key poses of its trajectory (`waypoints`); for break contact the final pose. A
+    make contact's locations are learned over the `maintain` primitive that follows it."""
     X_start, X_end = traj.at(p.start), traj.at(p.end)
     out = {"X_WO_start": _matrix(X_start), "X_WO_end": _matrix(X_end),
            "contact_set_start": _contact_set(contacts, p.object, p.start),
@@ -210,6 +217,8 @@ def parameters(p: Primitive, traj: _Trajectory, references: dict[str, RigidTrans
                            "X_RO": _matrix(ref.inverse().multiply(X)),
                            "contact_set": _contact_set(contacts, p.object, e["time"])})
         out["events"] = events
+        out["waypoints"] = [{"time": round(t, 4), "X_WO": _matrix(X)} for t, X in waypoints(
+            traj.times, traj.poses, p.start, p.end, symmetric=symmetric)]
     if p.type == "break_contact":
         out["final_pose_W"] = _matrix(X_start)
     return out
@@ -345,7 +354,8 @@ def learn(*, recording, out, segmenter: str = "color", gsam_weights=None, frame_
                       "environment": RigidTransform()}
         policy_prims = [{**p.to_json(), "parameters": parameters(
             p, trajectories[p.object], references, contacts,
-            primitives[k + 1] if k + 1 < len(primitives) else None)}
+            primitives[k + 1] if k + 1 < len(primitives) else None,
+            symmetric=symmetry(prompts[p.object]) == "z")}
             for k, p in enumerate(primitives)]
         files = {name: job.result() for name, job in jobs.items()}
         seconds["meshes_wait"] = time.perf_counter() - t
@@ -360,8 +370,7 @@ def learn(*, recording, out, segmenter: str = "color", gsam_weights=None, frame_
         policy = {
             "task": rec.meta.source or "demonstration",
             "objects": {o: {"prompt": prompts[o], "model": entry(o),
-                            "symmetry": "z" if any(w in prompts[o] for w in SYMMETRIC_WORDS)
-                            else "none",
+                            "symmetry": symmetry(prompts[o]),
                             "X_WO_model": _matrix(models[o].X_WO)}
                         for o in models if not models[o].static},
             "environment": entry("environment"),

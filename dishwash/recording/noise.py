@@ -13,6 +13,9 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
+from pydrake.systems.sensors import ImageDepth16U, ImageRgba8U
 
 from dishwash.recording.format import CameraInfo
 
@@ -96,3 +99,60 @@ def calibrated(camera: CameraInfo, rng: np.random.Generator, p: NoiseProfile) ->
     K[0, 0] *= 1 + p.focal_error * rng.standard_normal()
     K[1, 1] = K[0, 0]
     return CameraInfo(camera.name, camera.width, camera.height, K, X, camera.depth_unit)
+
+
+class SensorNoise(LeafSystem):
+    """The noise profile applied to live camera images (the sim station renders clean ones):
+    what a RealSense between the simulated world and the software would add.
+
+    .. pydrake_system::
+
+        name: SensorNoise
+        input_ports:
+        - camera0.rgb_image
+        - camera0.depth_image
+        - ...
+        output_ports:
+        - camera0.rgb_image
+        - camera0.depth_image
+        - ...
+
+    Depth is uint16 millimetres in and out. Each image's noise is drawn from a generator
+    seeded by (seed, camera, time in ms): the same seed gives the same images.
+    """
+
+    def __init__(self, cameras: list[str], profile: str, seed: int = 0):
+        super().__init__()
+        self._profile, self._seed = get_profile(profile), seed
+        self._rgb_in, self._depth_in = {}, {}
+        for k, cam in enumerate(cameras):
+            self._rgb_in[cam] = self.DeclareAbstractInputPort(
+                f"{cam}.rgb_image", AbstractValue.Make(ImageRgba8U()))
+            self._depth_in[cam] = self.DeclareAbstractInputPort(
+                f"{cam}.depth_image", AbstractValue.Make(ImageDepth16U()))
+            self.DeclareAbstractOutputPort(
+                f"{cam}.rgb_image", lambda: AbstractValue.Make(ImageRgba8U()),
+                lambda ctx, out, cam=cam, k=k: self._calc_rgb(ctx, out, cam, k))
+            self.DeclareAbstractOutputPort(
+                f"{cam}.depth_image", lambda: AbstractValue.Make(ImageDepth16U()),
+                lambda ctx, out, cam=cam, k=k: self._calc_depth(ctx, out, cam, k))
+
+    def _rng(self, context, k: int, channel: int) -> np.random.Generator:
+        return np.random.default_rng([self._seed, k, channel, round(context.get_time() * 1e3)])
+
+    def _calc_rgb(self, context, output, cam: str, k: int) -> None:
+        image = self._rgb_in[cam].Eval(context)
+        data = np.array(image.data, copy=True)
+        data[:, :, :3] = noisy_rgb(data[:, :, :3], self._rng(context, k, 0), self._profile)
+        out = ImageRgba8U(image.width(), image.height())
+        out.mutable_data[:] = data
+        output.set_value(out)
+
+    def _calc_depth(self, context, output, cam: str, k: int) -> None:
+        image = self._depth_in[cam].Eval(context)
+        rgb = np.asarray(self._rgb_in[cam].Eval(context).data)[:, :, :3]
+        depth = noisy_depth(np.asarray(image.data)[:, :, 0], rgb, self._rng(context, k, 1),
+                            self._profile)
+        out = ImageDepth16U(image.width(), image.height())
+        out.mutable_data[:, :, 0] = depth
+        output.set_value(out)

@@ -72,6 +72,7 @@ class Decomposition:
     preprocess: int = 20  # manifold-preprocessing voxel resolution
     resolution: int = 500
     mcts_iterations: int = 20
+    smooth: int = 0  # Taubin smoothing passes first (depth noise leaves bumps CoACD would hull)
 
 
 # An object: coarse is enough for a held dish. The kitchen: fine enough that the sink stays
@@ -80,6 +81,11 @@ class Decomposition:
 OBJECT_PARTS = Decomposition()
 ENVIRONMENT_PARTS = Decomposition(threshold=0.05, max_parts=64, max_faces=4000, preprocess=50,
                                   resolution=1000)
+# The kitchen the robot plans in: finer, so that the faucet's column, its lever's hub and the
+# wall behind them stay apart (at the settings above one part spans all three and fills the
+# room the hand needs at the lever); about 45 s, once per run.
+PLANNING_PARTS = Decomposition(threshold=0.03, max_parts=128, max_faces=6000, preprocess=50,
+                               resolution=1000, smooth=10)
 
 
 def decimate(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
@@ -96,6 +102,9 @@ def convex_parts(mesh: trimesh.Trimesh, settings: Decomposition = OBJECT_PARTS,
     """CoACD's approximate convex decomposition of the mesh, decimated first: a room-sized
     Poisson mesh has far more triangles than collision needs."""
     coacd.set_log_level("error")
+    if settings.smooth:
+        mesh = mesh.copy()
+        trimesh.smoothing.filter_taubin(mesh, iterations=settings.smooth)
     mesh = decimate(mesh, settings.max_faces)
     parts = coacd.run_coacd(
         coacd.Mesh(mesh.vertices, mesh.faces), threshold=settings.threshold,
@@ -189,12 +198,13 @@ def environment_model(scene_W: Cloud, objects_W: list[Cloud], clearance: float =
     return Model("environment", remove_outliers(scene), RigidTransform(), static=True)
 
 
-def build_meshes(model: Model, out: Path) -> ModelFiles:
+def build_meshes(model: Model, out: Path,
+                 environment_parts: Decomposition = ENVIRONMENT_PARTS) -> ModelFiles:
     """Poisson mesh, CoACD parts and the SDF of one model, written into `out`."""
     if model.static:
         mesh = poisson_mesh(model.cloud, depth=8, normal_radius=0.03,
                             camera_side=np.array([0.0, 0.0, 3.0]))
-        return write_model(model.name, mesh, convex_parts(mesh, ENVIRONMENT_PARTS), out,
+        return write_model(model.name, mesh, convex_parts(mesh, environment_parts), out,
                            static=True)
     mesh = poisson_mesh(model.cloud, depth=7, normal_radius=0.01)
     return write_model(model.name, mesh, convex_parts(mesh, OBJECT_PARTS), out)

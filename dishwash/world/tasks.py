@@ -43,11 +43,30 @@ class TaskSpec:
     rest_z: float
 
 
+KITCHEN_PARTS = ("counter", "sink", "faucet", "outlet", "rack", "lever")
+HAND_PARTS = ("fr3_hand", *FINGERS)
+
+
 @dataclass(frozen=True)
 class TaskProgress:
     water_was_on: bool = False
     picked: bool = False
     last: WorldState | None = None
+    collisions: tuple = ()  # (time, robot body, kitchen part): first unintended touches
+
+
+def kitchen_collisions(state: WorldState) -> set[tuple[str, str]]:
+    """The robot touching the kitchen where it is not meant to: any arm link or the hand
+    on any kitchen part, except the hand and fingers on the faucet lever."""
+    out = set()
+    for body, touching in state.contacts.items():
+        if not body.startswith("fr3_"):
+            continue
+        for part in touching & set(KITCHEN_PARTS):
+            if part == "lever" and body in HAND_PARTS:
+                continue
+            out.add((body, part))
+    return out
 
 
 def held_by_both_fingers(state: WorldState, dish: str) -> bool:
@@ -58,11 +77,15 @@ def held_by_both_fingers(state: WorldState, dish: str) -> bool:
 
 def update_progress(progress: TaskProgress, state: WorldState, task: TaskSpec) -> TaskProgress:
     lifted = state.X_WO[task.dish].translation()[2] > task.rest_z + LIFT_CLEARANCE
+    seen = {(a, b) for _, a, b in progress.collisions}
+    new = tuple((round(state.time, 3), a, b) for a, b in sorted(kitchen_collisions(state))
+                if (a, b) not in seen)
     return replace(
         progress,
         water_was_on=progress.water_was_on or state.water_on,
         picked=progress.picked or (lifted and held_by_both_fingers(state, task.dish)),
         last=state,
+        collisions=progress.collisions + new,
     )
 
 
@@ -130,6 +153,11 @@ class TaskMonitor(LeafSystem):
     def _calc(self, context, output) -> None:
         output.set_value(success(context.get_abstract_state(self._progress).get_value(),
                                  self._task))
+
+    def kitchen_collisions(self, context) -> list:
+        """[(time, robot body, kitchen part)]: when each unintended touch first happened."""
+        return [list(c) for c in context.get_abstract_state(self._progress).get_value()
+                .collisions]
 
 
 def task_for(station, dish: str | None = None) -> TaskSpec:

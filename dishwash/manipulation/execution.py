@@ -1,0 +1,503 @@
+"""The PolicyExecutor (paper step i): the state machine over the policy's primitives.
+
+For each object the policy makes contact, maintains it and breaks it. The executor turns
+that into steps, each one motion of the arm (planned by the systems downstream of it) or a
+hand action:
+
+    make contact:     perceive, latch the poses -> reach (approach, then in)  -> close
+    maintain contact: follow the object trajectory with the object in the hand
+    break contact:    open -> retreat (back along the approach, then home)
+
+The object trajectory of a maintained contact is the demonstration's (its key poses),
+carried into this scene by the reference objects it touched there: from the object's own
+latched start pose, through the water outlet while the water touches it, to the
+environment where it is set down; between two references the offset is blended in time.
+The state (current primitive and step, latched poses, the reconstructed scene, the chosen
+grasp, a failure) is abstract and changes only in discrete events, so everything between
+this system and the FrankaPdCommand is computed once per step.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.framework import LeafSystem
+
+from dishwash.learning.waypoints import interpolate
+from dishwash.manipulation.grasps import Grasp, grasps_at, push_contacts
+from dishwash.manipulation.messages import MeshBody, TimedTrajectory
+from dishwash.manipulation.proposals import KeyPose
+from dishwash.vision.fusion import Cloud
+from dishwash.vision.models import PLANNING_PARTS, build_meshes, environment_model
+from dishwash.world.fr3 import HAND_MAX_OPENING
+
+logger = logging.getLogger(__name__)
+
+FIXED = ("outlet",)  # objects that never move
+FAILURES = ("pose_estimation", "motion_planning", "grasp", "other")
+SURVEY_FRAMES = 5  # camera frames fused into the environment model
+CLOSE_TIME = 1.2  # s for the fingers to close (or open) and settle
+GRASP_FORCE = 40.0  # N
+RETREAT = 0.08  # m back along the approach after letting go
+SETTLE = 0.3  # s after a motion's end before the next step
+GRASPS_PER_LOCATION = 12
+MIN_OPENING = 0.003  # m: a hand closed further than this holds nothing
+
+
+def matrix(m) -> RigidTransform:
+    return RigidTransform(np.asarray(m, float))
+
+
+@dataclass(frozen=True)
+class Failure:
+    kind: str  # one of FAILURES
+    step: str  # e.g. "make_contact bowl"
+    message: str
+
+    def to_json(self) -> dict:
+        return {"kind": self.kind, "step": self.step, "message": self.message}
+
+
+def _symmetric_match(X_now: RigidTransform, X_demo: RigidTransform) -> RigidTransform:
+    """X_now turned about its own z axis to the angle nearest X_demo's (an object symmetric
+    about z looks the same at every angle; ICP's angle about that axis means nothing)."""
+    R = X_now.rotation().inverse().multiply(X_demo.rotation()).matrix()
+    turn = np.arctan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1])
+    return X_now.multiply(RigidTransform(RotationMatrix.MakeZRotation(turn)))
+
+
+def _anchors(params: dict, X_start_now: RigidTransform, X_start_demo: RigidTransform,
+             references_now: dict, references_demo: dict) -> list[tuple[float, RigidTransform]]:
+    """(time, X_delta) at the primitive's start and at each contact event whose reference is
+    known in both scenes: X_now = X_delta X_demo there."""
+    out = [(None, X_start_now.multiply(X_start_demo.inverse()))]
+    for e in params.get("events", []):
+        ref = e.get("reference")
+        if ref in references_now and ref in references_demo:
+            out.append((float(e["time"]), references_now[ref].multiply(
+                references_demo[ref].inverse())))
+    return out
+
+
+def _touching(events: list[dict], t: float, start_set: list[str]) -> tuple[str, ...]:
+    """What the object touches at time t, from its contact set at the start and the events."""
+    now = set(start_set) - {"hand"}
+    for e in sorted(events, key=lambda e: e["time"]):
+        if e["time"] > t + 1e-6:
+            break
+        (now.add if e["contact"] else now.discard)(e["with"])
+    return tuple(sorted(now))
+
+
+def object_trajectory(primitive: dict, X_WO_now: RigidTransform, references_now: dict,
+                      references_demo: dict, symmetry: str) -> list[KeyPose]:
+    """The maintained contact's key poses carried into this scene (see the module
+    docstring); the first is the object's latched pose itself."""
+    params = primitive["parameters"]
+    start = float(primitive["start"])
+    demo = [(float(w["time"]), matrix(w["X_WO"])) for w in params.get("waypoints", [])]
+    if not demo:
+        demo = [(start, matrix(params["X_WO_start"])), (float(primitive["end"]),
+                                                        matrix(params["X_WO_end"]))]
+    X_demo0 = demo[0][1]
+    X_now0 = _symmetric_match(X_WO_now, X_demo0) if symmetry == "z" else X_WO_now
+    anchors = _anchors(params, X_now0, X_demo0, references_now, references_demo)
+    anchors[0] = (start, anchors[0][1])
+    anchors.sort(key=lambda a: a[0])
+    times = [a[0] for a in anchors]
+    events = params.get("events", [])
+    out = []
+    for t, X in demo:
+        k = int(np.searchsorted(times, t, side="right")) - 1
+        if k >= len(anchors) - 1:
+            delta = anchors[-1][1]
+        else:
+            (t0, D0), (t1, D1) = anchors[k], anchors[k + 1]
+            delta = interpolate(D0, D1, (t - t0) / max(t1 - t0, 1e-9))
+        out.append(KeyPose(t, delta.multiply(X), _touching(events, t, params.get(
+            "contact_set_start", []))))
+    out[0] = KeyPose(out[0].time, X_now0, out[0].touching)
+    return out
+
+
+def holds_object(name: str) -> bool:
+    """The hand holds the dishes; it pushes the faucet's lever."""
+    return name != "lever"
+
+
+def push_direction(maintain: dict | None, contact_O) -> np.ndarray:
+    """Which way the contact location moved as the demonstration began to push (in the
+    object frame at the start): from the first key pose to the next that moved it 1 cm."""
+    if maintain is None:
+        return np.array([0.0, 0.0, -1.0])
+    params = maintain["parameters"]
+    poses = [matrix(w["X_WO"]) for w in params.get("waypoints", [])] or [
+        matrix(params["X_WO_start"]), matrix(params["X_WO_end"])]
+    p = np.asarray(contact_O, float)
+    start = poses[0].multiply(p)
+    for X in poses[1:]:
+        d = X.multiply(p) - start
+        if np.linalg.norm(d) > 0.01:
+            return poses[0].rotation().inverse().multiply(d / np.linalg.norm(d))
+    d = poses[-1].multiply(p) - start
+    return poses[0].rotation().inverse().multiply(d / max(np.linalg.norm(d), 1e-9))
+
+
+@dataclass(frozen=True)
+class PlanRequest:
+    """One step for the planners. `kind`: "reach" (tcp to the grasp: targets are the
+    object's key poses, the first where it is now, the rest the maintained contact's, which
+    the chosen grasp must also reach), "follow" (the object along its key poses in the
+    hand), "move" (the tcp to `tcp_goals` in turn, then to `q_goal` if given) or "hold"
+    (stay; the hand changes)."""
+
+    step: int = -1
+    kind: str = "hold"
+    start_time: float = 0.0
+    q_start: np.ndarray = field(default_factory=lambda: np.zeros(7))
+    bodies: tuple = ()  # MeshBody
+    touching: tuple = ()  # bodies the hand may touch
+    poses: tuple = ()  # KeyPose, object poses (reach, follow)
+    symmetry: str = "none"
+    grasps: tuple = ()  # Grasp candidates in the object frame
+    tcp_goals: tuple = ()  # RigidTransform
+    q_goal: np.ndarray | None = None
+    min_duration: float = 0.0
+    opening: float = HAND_MAX_OPENING
+    force: float = GRASP_FORCE
+    retreat: float = 0.0  # m back along the tcp's approach axis first ("move")
+    tilt: bool = True  # may the proposer tilt the object in the air (not a lever on its hinge)
+    stream_xy: tuple | None = None  # where the water falls, under the perceived outlet
+    label: str = ""
+
+
+@dataclass(frozen=True)
+class Progress:
+    """The executor's state."""
+
+    primitive: int = 0
+    phase: str = "start"  # start, reach, close, follow, open, retreat, done, failed
+    step: int = 0
+    request: PlanRequest = field(default_factory=PlanRequest)
+    poses: dict = field(default_factory=dict)  # latched object poses
+    previous: dict = field(default_factory=dict)  # last PoseEstimates
+    environment: tuple = ()  # MeshBody of the reconstructed environment
+    survey: tuple = ()  # environment clouds of the first frames, before it is built
+    grasp: Grasp | None = None
+    failure: Failure | None = None  # the first
+    failures: tuple = ()  # all of them
+    log: tuple = ()  # (time, text)
+
+    def logged(self, t: float, text: str) -> Progress:
+        logger.info("%.2f s: %s", t, text)
+        return replace(self, log=(*self.log, (round(t, 3), text)))
+
+
+class PolicyExecutor(LeafSystem):
+    """The state machine over a policy's primitives.
+
+    .. pydrake_system::
+
+        name: PolicyExecutor
+        input_ports:
+        - scene
+        - plan
+        - trajectory
+        - fr3.position_measured
+        - hand.state_measured
+        output_ports:
+        - request
+        - status
+
+    `scene` is the ScenePerception's `SceneObservation` (read only at the start of each
+    primitive); `plan` the IkSolver's chosen grasp (read when a reach ends); `trajectory`
+    the retimed `TimedTrajectory` of the current step. `request` is the `PlanRequest` of the
+    current step; `status` the `Progress` (phase, failure, log).
+    """
+
+    def __init__(self, policy: dict, root: Path, *, q_home, period: float = 0.01,
+                 work_dir: Path | None = None):
+        super().__init__()
+        self._policy, self._root = policy, Path(root)
+        self._q_home = np.asarray(q_home, float)
+        self._work = Path(work_dir) if work_dir else Path(tempfile.mkdtemp(prefix="dishwash-"))
+        self._meshes = {o: trimesh.load(self._root / v["model"]["visual"], force="mesh")
+                        for o, v in policy["objects"].items()}
+        self._parts = {o: tuple(str(self._root / p) for p in v["model"]["parts"])
+                       for o, v in policy["objects"].items()}
+        self._demo_refs = {"water": matrix(policy["objects"]["outlet"]["X_WO_model"]),
+                           "outlet": matrix(policy["objects"]["outlet"]["X_WO_model"]),
+                           "environment": RigidTransform()} \
+            if "outlet" in policy["objects"] else {"environment": RigidTransform()}
+        self._scene = self.DeclareAbstractInputPort("scene", AbstractValue.Make(object()))
+        self._plan = self.DeclareAbstractInputPort("plan", AbstractValue.Make(object()))
+        self._traj = self.DeclareAbstractInputPort(
+            "trajectory", AbstractValue.Make(TimedTrajectory()))
+        self._q = self.DeclareVectorInputPort("fr3.position_measured", 7)
+        self._hand = self.DeclareVectorInputPort("hand.state_measured", 2)
+        self._state = self.DeclareAbstractState(AbstractValue.Make(Progress()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
+        ticket = {self.abstract_state_ticket(self._state)}
+        self.DeclareAbstractOutputPort("request", lambda: AbstractValue.Make(PlanRequest()),
+                                       self._calc_request, prerequisites_of_calc=ticket)
+        self.DeclareAbstractOutputPort("status", lambda: AbstractValue.Make(Progress()),
+                                       self._calc_status, prerequisites_of_calc=ticket)
+
+    # --- outputs ---------------------------------------------------------------------------
+
+    def _progress(self, context) -> Progress:
+        return context.get_abstract_state(self._state).get_value()
+
+    def _calc_request(self, context, output) -> None:
+        output.set_value(self._progress(context).request)
+
+    def _calc_status(self, context, output) -> None:
+        output.set_value(self._progress(context))
+
+    # --- the state machine -----------------------------------------------------------------
+
+    @property
+    def primitives(self) -> list[dict]:
+        return self._policy["primitives"]
+
+    def _label(self, k: int) -> str:
+        p = self.primitives[min(k, len(self.primitives) - 1)]
+        return f"{p['type']} {p['object']}"
+
+    def _fail(self, context, p: Progress, t: float, kind: str, message: str) -> Progress:
+        """Records the failure; then, if another object's primitives follow and the arm can
+        get home, goes on with them (the rest of the task is still scored), else stops."""
+        failure = Failure(kind, self._label(p.primitive), message)
+        p = replace(p.logged(t, f"failed ({kind}): {message}"),
+                    failure=p.failure or failure, failures=(*p.failures, failure))
+        following = [j for j in range(p.primitive + 1, len(self.primitives))
+                     if self.primitives[j]["type"] == "make_contact"]
+        recovering = p.request.label == "recover"
+        q_now = np.asarray(self._q.Eval(context), float)
+        if following and not recovering:
+            request = self._request(p, t, q_now, kind="move", retreat=0.0,
+                                    q_goal=self._q_home, bodies=p.environment,
+                                    opening=HAND_MAX_OPENING, label="recover")
+            return replace(p, phase="retreat", primitive=following[0] - 1, step=p.step + 1,
+                           request=request, grasp=None)
+        return replace(p, phase="failed", request=replace(
+            p.request, kind="hold", step=p.step + 1, start_time=t, label="failed"))
+
+    def _update(self, context, state) -> None:
+        p = self._progress(context)
+        t = context.get_time()
+        new = p
+        try:
+            new = self._advance(context, p, t)
+        except Exception as e:  # a bug must end the run with a report, not a traceback
+            logger.exception("executor step failed")
+            new = self._fail(context, p, t, "other", f"{type(e).__name__}: {e}")
+        if new is not p:
+            state.get_mutable_abstract_state(self._state).set_value(new)
+
+    def _step_done(self, context, p: Progress, t: float) -> bool | str:
+        traj: TimedTrajectory = self._traj.Eval(context)
+        if traj.step != p.request.step:
+            return False
+        if traj.failure is not None:
+            return traj.failure
+        return t >= traj.start_time + traj.duration + SETTLE
+
+    def _request(self, p: Progress, t: float, q_start, **kw) -> PlanRequest:
+        return PlanRequest(step=p.step + 1, start_time=t, q_start=np.asarray(q_start, float),
+                           **kw)
+
+    def _end_q(self, context) -> np.ndarray:
+        traj: TimedTrajectory = self._traj.Eval(context)
+        if traj.trajectory is None:
+            return np.asarray(self._q.Eval(context), float)
+        return traj.q(traj.start_time + traj.duration)
+
+    def _advance(self, context, p: Progress, t: float) -> Progress:
+        if p.phase in ("done", "failed"):
+            return p
+        if p.phase != "start":
+            done = self._step_done(context, p, t)
+            if isinstance(done, str):
+                kind = "motion_planning" if "motion planning" in done or "IK" in done \
+                    or "no path" in done else "other"
+                if "grasp" in done:
+                    kind = "grasp"
+                return self._fail(context, p, t, kind, done)
+            if not done:
+                return p
+        q_end = self._end_q(context) if p.phase != "start" else \
+            np.asarray(self._q.Eval(context), float)
+        return self._next(context, p, t, q_end)
+
+    def _bodies(self, p: Progress, poses: dict, held: str | None = None,
+                X_GO: RigidTransform | None = None) -> tuple:
+        out = list(p.environment)
+        for name, X in poses.items():
+            if name == held or name == "outlet":
+                continue
+            out.append(MeshBody(name, self._parts[name], X, "world"))
+        if held is not None and holds_object(held):
+            out.append(MeshBody(held, self._parts[held], X_GO, "hand"))
+        return tuple(out)
+
+    def _perceive(self, context, p: Progress, t: float) -> Progress | None:
+        """Looks at the scene and latches the poses; None (and a failure) if an object the
+        rest of the policy needs is missing."""
+        scene = self._scene.Eval(context)
+        needed = {q["object"] for q in self.primitives[p.primitive:]}
+        # A fixture seen once stays where it was (the outlet is small and often hidden).
+        missing = {o: why for o, why in scene.missing.items()
+                   if o in needed | {"outlet"} and not (o in FIXED and o in p.poses)}
+        if missing:
+            return self._fail(context, p, t, "pose_estimation", "; ".join(missing.values()))
+        poses = {**{o: X for o, X in p.poses.items() if o in FIXED},
+                 **{o: e.X_WO for o, e in scene.poses.items()}}
+        p = replace(p, poses=poses, previous=dict(scene.poses))
+        if not p.environment:
+            # The frames of the survey, fused: each voxel averages them all.
+            cloud = environment_model(Cloud.concatenate(
+                [*p.survey, scene.environment.cloud]), [])
+            files = build_meshes(cloud, self._work, PLANNING_PARTS)
+            p = replace(p, survey=(), environment=(MeshBody("environment", tuple(
+                str(f) for f in files.parts), RigidTransform(), "world"),))
+            p = p.logged(t, f"environment model from {len(cloud.cloud)} points: "
+                         f"{len(files.parts)} convex parts")
+        return p.logged(t, "perceived " + ", ".join(
+            f"{o} at {np.round(X.translation(), 3).tolist()}" for o, X in poses.items()))
+
+    def _next(self, context, p: Progress, t: float, q_end: np.ndarray) -> Progress:
+        prims = self.primitives
+        phase, k = p.phase, p.primitive
+        if phase == "start" and len(p.survey) < SURVEY_FRAMES - 1:
+            # Still, the robot looks at the kitchen a few times (the noise of each frame
+            # is its own) before it builds the environment model.
+            return replace(p, survey=(*p.survey, self._scene.Eval(context).environment.cloud))
+        if phase == "retreat" or phase == "start":
+            if phase == "retreat":
+                k += 1
+                p = replace(p, primitive=k)
+            if k >= len(prims):
+                return replace(p.logged(t, "policy done"), phase="done",
+                               request=replace(p.request, kind="hold", step=p.step + 1,
+                                               start_time=t, label="done"))
+            if prims[k]["type"] != "make_contact":
+                return self._fail(context, p, t, "other", f"primitive {k} is a {prims[k]['type']}, "
+                                  "expected make_contact")
+            p = self._perceive(context, p, t)
+            if p.phase == "failed":
+                return p
+            return self._reach(context, p, t, q_end)
+        if phase == "reach" and p.request.grasps and p.request.grasps[0].push:
+            plan = self._plan.Eval(context)  # a push: the hand is closed already
+            return self._follow(context, replace(p, grasp=getattr(plan, "grasp", None)), t,
+                                q_end, k + 1)
+        if phase == "reach":
+            request = self._request(p, t, q_end, kind="hold", opening=0.0,
+                                    force=GRASP_FORCE, min_duration=CLOSE_TIME,
+                                    label=f"close on the {prims[k]['object']}")
+            plan = self._plan.Eval(context)
+            grasp = getattr(plan, "grasp", None)
+            return replace(p, phase="close", step=p.step + 1, request=request, grasp=grasp)
+        if phase == "close":
+            opening = float(self._hand.Eval(context)[0])
+            obj = prims[k]["object"]
+            if opening < MIN_OPENING:
+                return self._fail(context, p, t, "grasp", "the hand closed on nothing at "
+                                  f"the {obj} (opening {opening * 1000:.1f} mm)")
+            return self._follow(context, p, t, q_end, k + 1)
+        if phase == "follow" and p.grasp is not None and p.grasp.push:
+            p = replace(p, primitive=k + 1 if k + 1 < len(prims) and
+                        prims[k + 1]["type"] == "break_contact" else k, phase="open")
+            return self._next(context, p, t, q_end)
+        if phase == "follow":
+            request = self._request(p, t, q_end, kind="hold", opening=self._release(p),
+                                    force=GRASP_FORCE, min_duration=CLOSE_TIME,
+                                    label=f"let go of the {prims[k]['object']}")
+            return replace(p, phase="open", primitive=k + 1 if k + 1 < len(prims) and
+                           prims[k + 1]["type"] == "break_contact" else k, step=p.step + 1,
+                           request=request)
+        if phase == "open":
+            request = self._request(p, t, q_end, kind="move", retreat=RETREAT,
+                                    q_goal=self._q_home, bodies=self._bodies(p, {}),
+                                    opening=self._release(p), label="retreat")
+            return replace(p, phase="retreat", step=p.step + 1, request=request)
+        return self._fail(context, p, t, "other", f"unknown phase {phase}")
+
+    def _release(self, p: Progress) -> float:
+        """How far the hand opens to let go: as far as it opened to grasp."""
+        return p.grasp.opening if p.grasp is not None else HAND_MAX_OPENING
+
+    def _maintain_for(self, k: int) -> dict | None:
+        nxt = self.primitives[k + 1] if k + 1 < len(self.primitives) else None
+        return nxt if nxt and nxt["type"] == "maintain_contact" else None
+
+    def _reach(self, context, p: Progress, t: float, q_start) -> Progress:
+        prim = self.primitives[p.primitive]
+        obj = prim["object"]
+        X_WO = p.poses[obj]
+        symmetry = self._policy["objects"][obj]["symmetry"]
+        maintain = self._maintain_for(p.primitive)
+        grasps = []
+        for c in prim["parameters"].get("contact_locations_O", []):
+            if holds_object(obj):
+                found = grasps_at(self._meshes[obj], c, X_WO)
+            else:
+                found = push_contacts(self._meshes[obj], c, X_WO, push_direction(maintain, c))
+            grasps += found[:GRASPS_PER_LOCATION]
+        if not grasps:
+            return self._fail(context, p, t, "grasp", f"no antipodal, collision-free grasp on the "
+                              f"{obj}'s mesh at its contact locations")
+        follow = object_trajectory(maintain, X_WO, self._refs_now(p), self._demo_refs,
+                                   symmetry) if maintain else []
+        # One frame for the whole primitive: the latched pose (turned, for a symmetric
+        # object, to the demonstration's angle about its axis).
+        X_ref = follow[0].X_WO if follow else X_WO
+        poses = (KeyPose(t, X_ref, ("environment",)),) + tuple(follow[1:])
+        request = self._request(p, t, q_start, kind="reach", poses=poses, symmetry=symmetry,
+                                grasps=tuple(grasps), bodies=self._bodies(p, p.poses),
+                                touching=(obj,), opening=HAND_MAX_OPENING,
+                                tilt=holds_object(obj), stream_xy=self._stream(p),
+                                label=f"reach the {obj}")
+        return replace(p, phase="reach", step=p.step + 1, request=request)
+
+    def _stream(self, p: Progress) -> tuple | None:
+        if "outlet" not in p.poses:
+            return None
+        return tuple(float(x) for x in p.poses["outlet"].translation()[:2])
+
+    def _refs_now(self, p: Progress) -> dict:
+        refs = {"environment": RigidTransform()}
+        if "outlet" in p.poses:
+            refs["water"] = refs["outlet"] = p.poses["outlet"]
+        return refs
+
+    def _follow(self, context, p: Progress, t: float, q_start, k: int) -> Progress:
+        prim = self.primitives[k] if k < len(self.primitives) else None
+        if prim is None or prim["type"] != "maintain_contact":
+            return self._fail(context, p, t, "other", f"primitive {k} should maintain the contact")
+        obj = prim["object"]
+        grasp = p.grasp
+        if grasp is None:
+            return self._fail(context, p, t, "grasp", f"no grasp was chosen for the {obj}")
+        # The chosen grasp is in the frame the reach planned in (the planner's proposal
+        # turned it about a symmetry axis already).
+        symmetry = self._policy["objects"][obj]["symmetry"]
+        poses = object_trajectory(prim, p.poses[obj], self._refs_now(p), self._demo_refs,
+                                  symmetry)
+        request = self._request(
+            p, t, q_start, kind="follow", poses=tuple(poses), symmetry="none",
+            grasps=(grasp,), bodies=self._bodies(p, p.poses, held=obj,
+                                                 X_GO=grasp.X_OG.inverse()),
+            touching=(obj,), opening=0.0, force=GRASP_FORCE, tilt=holds_object(obj),
+            stream_xy=self._stream(p),
+            min_duration=float(prim["end"]) - float(prim["start"]),
+            label=f"{obj}: maintain the contact")
+        return replace(p, phase="follow", primitive=k, step=p.step + 1, request=request)

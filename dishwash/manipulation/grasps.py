@@ -1,0 +1,267 @@
+"""Two-finger grasps from the demonstrated contact locations (part of paper step k).
+
+The human's contact location on an object (learned, in the object frame) says where to
+hold it. A grasp there is found on the reconstructed mesh: a closing axis through the
+location along which a line enters and leaves the surface within the hand's opening with
+the surface normals facing the fingers (antipodal), and an approach direction square to it
+along which the open fingers slide in without touching the mesh. The tcp frame of the Franka
+Hand has y along the closing axis and z along the approach (the pads' centres are at the tcp).
+Candidates are ranked by how far the approach points down in the world, how square the
+surface is to the fingers, and how near the grasp is to the demonstrated location.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+import trimesh
+from pydrake.math import RigidTransform, RotationMatrix
+
+from dishwash.world.fr3 import HAND_MAX_OPENING
+
+MAX_WIDTH = HAND_MAX_OPENING - 0.015  # m: what the open hand closes on with room to spare
+ANTIPODAL = np.cos(np.radians(35.0))  # the normals within 35 degrees of the closing axis
+APPROACH = 0.06  # m: the fingers slide in from this far back
+FINGER_CLEARANCE = 0.003  # m between the open fingers and the mesh while they slide in
+TIP = 0.02  # m from the tcp to the fingertips along the approach
+TIP_HEIGHT = 0.035  # m above the object's base the fingertips should stay
+APPROACH_SPARE = 0.025  # m the hand opens wider than the grasp's width to slide in
+
+
+class GraspError(RuntimeError):
+    """No antipodal, collision-free grasp at the contact location."""
+
+
+@dataclass(frozen=True)
+class Grasp:
+    X_OG: RigidTransform  # the tcp in the object frame
+    width: float  # m between the two contact points
+    score: float
+    push: bool = False  # a closed hand pushing with its fingertips' front, not a pinch
+
+    @property
+    def opening(self) -> float:
+        """How far the hand opens to slide in: the width and some room, not all the way (a
+        lever beside the faucet's spout leaves no room for a wide-open finger); a push keeps
+        the hand closed."""
+        return 0.0 if self.push else approach_opening(self.width)
+
+    def approach(self, X_WG: RigidTransform) -> list[RigidTransform]:
+        """The tcp poses that bring the hand in, ending at X_WG: for a pinch, down the
+        approach axis; for a push, down the approach axis backed off from the surface,
+        then onto it."""
+        if not self.push:
+            return [pre_grasp(X_WG), pre_grasp(X_WG, APPROACH / 2), X_WG]
+        off = X_WG.multiply(RigidTransform([-(PRESS + 2 * FINGER_CLEARANCE), 0.0, 0.0]))
+        return [pre_grasp(off), off, X_WG]
+
+
+def approach_opening(width: float) -> float:
+    return float(min(HAND_MAX_OPENING, width + APPROACH_SPARE))
+
+
+class MeshQuery:
+    """Ray casts and distances on one mesh (Open3D's RaycastingScene)."""
+
+    def __init__(self, mesh: trimesh.Trimesh):
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                                  o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+
+    def closest(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ans = self._scene.compute_closest_points(o3d.core.Tensor(
+            np.atleast_2d(p).astype(np.float32)))
+        return ans["points"].numpy()[0].astype(float), ans["primitive_normals"].numpy()[0]
+
+    def crossings(self, origin: np.ndarray, direction: np.ndarray, length: float):
+        """Where the segment origin + s * direction (0 <= s <= length) crosses the surface:
+        [(s, normal)] in order."""
+        out, o = [], np.asarray(origin, float)
+        d = np.asarray(direction, float)
+        travelled = 0.0
+        for _ in range(8):
+            rays = o3d.core.Tensor(np.hstack([o, d])[None].astype(np.float32))
+            hit = self._scene.cast_rays(rays)
+            s = float(hit["t_hit"].numpy()[0])
+            if not np.isfinite(s) or travelled + s > length:
+                break
+            travelled += s
+            out.append((travelled, hit["primitive_normals"].numpy()[0].astype(float)))
+            o = o + (s + 1e-4) * d
+            travelled += 1e-4
+        return out
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        return self._scene.compute_distance(o3d.core.Tensor(
+            points.astype(np.float32))).numpy()
+
+
+def _directions(n: int) -> np.ndarray:
+    """n directions spread over the sphere (a Fibonacci lattice), deterministic."""
+    k = np.arange(n) + 0.5
+    z = 1 - 2 * k / n
+    phi = np.pi * (1 + 5 ** 0.5) * k
+    r = np.sqrt(1 - z * z)
+    return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+
+
+def _finger_points(opening: float) -> np.ndarray:
+    """Sample points of the open fingers' pads and distal links, in the tcp frame."""
+    x, z = np.meshgrid(np.linspace(-0.01, 0.01, 3), np.linspace(-0.05, 0.015, 8))
+    pts = []
+    for side in (-1, 1):
+        y = side * (opening / 2 + 0.003)
+        pts.append(np.column_stack([x.ravel(), np.full(x.size, y), z.ravel()]))
+    return np.vstack(pts)
+
+
+def antipodal_pair(query: MeshQuery, point: np.ndarray, axis: np.ndarray,
+                   max_width: float = MAX_WIDTH):
+    """Where the fingers closing along `axis` on `point` would touch: of the surface
+    crossings of the line through `point` (up to max_width either side), the outermost pair
+    that brackets it and lies within max_width, when the surface is square to the axis at
+    both (a reconstructed mesh need not be closed, so the normals' signs are not trusted).
+    Returns (centre, width, alignment) or None."""
+    hits = query.crossings(point - max_width * axis, axis, 2 * max_width)
+    best = None
+    for i, (s0, n0) in enumerate(hits):
+        if s0 > max_width:
+            break
+        for s1, n1 in hits[i + 1:]:
+            width = s1 - s0
+            if s1 < max_width or width > max_width:
+                continue
+            if best is None or width > best[1]:
+                best = (s0, width, n0, n1)
+    if best is None or best[1] < 1e-3:
+        return None
+    s0, width, n0, n1 = best
+    alignment = min(abs(float(n0 @ axis)), abs(float(n1 @ axis)))
+    if alignment < ANTIPODAL:
+        return None
+    return point - max_width * axis + (s0 + width / 2) * axis, width, alignment
+
+
+def grasps_at(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, *, axes: int = 48,
+              approaches: int = 12, max_offset: float = 0.03,
+              limit: int = 40) -> list[Grasp]:
+    """Antipodal, collision-free grasps near `contact_O`, best first (empty when none)."""
+    query = MeshQuery(mesh)
+    c, _ = query.closest(np.asarray(contact_O, float))
+    down_O = X_WO.rotation().inverse().multiply([0.0, 0.0, -1.0])
+    out = []
+    seen = []
+    # The line may miss a thin part at the surface point itself: probe around it too.
+    probes = [c] + [c + 0.01 * d for d in _directions(14)]
+    lines = [(p, axis) for axis in _directions(axes) for p in probes
+             if axis[np.argmax(np.abs(axis))] > 0]  # +axis and -axis are one closing axis
+    for probe, axis in lines:
+        pair = antipodal_pair(query, probe, axis)
+        if pair is None:
+            continue
+        centre, width, alignment = pair
+        if np.linalg.norm(centre - c) > max_offset:
+            continue
+        if any(np.linalg.norm(centre - s) < 1e-3 and abs(axis @ a) > 0.98 for s, a in seen):
+            continue
+        seen.append((centre, axis))
+        u = np.cross(axis, [0.0, 0.0, 1.0] if abs(axis[2]) < 0.9 else [1.0, 0.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(axis, u)
+        for k in range(approaches):
+            a = np.cos(2 * np.pi * k / approaches) * u + np.sin(2 * np.pi * k / approaches) * v
+            R = RotationMatrix(np.column_stack([np.cross(axis, a), axis, a]))
+            X_OG = RigidTransform(R, centre)
+            fingers = _finger_points(approach_opening(width))
+            path = np.vstack([X_OG.multiply((fingers - [0, 0, d]).T).T
+                              for d in np.linspace(0.0, APPROACH, 7)])
+            if query.distance(path).min() < FINGER_CLEARANCE:
+                continue
+            # the fingertips (2 cm past the tcp) should stay clear of what the object
+            # stands on: its frame's origin is at its base
+            tip = float((centre + TIP * a) @ -down_O)
+            score = (float(a @ down_O) + 0.5 * alignment - 10.0 * np.linalg.norm(centre - c)
+                     - 20.0 * max(0.0, TIP_HEIGHT - tip))
+            out.append(Grasp(X_OG, float(width), score))
+    return diverse(sorted(out, key=lambda g: -g.score))[:limit]
+
+
+def diverse(grasps: list[Grasp], angle: float = np.radians(25.0)) -> list[Grasp]:
+    """The same grasps reordered so that the first ones approach from different directions
+    (the best of each direction first): if the best approach is blocked in the scene, the
+    next one tried is not its near twin."""
+    picked, rest = [], []
+    for g in grasps:
+        a = g.X_OG.rotation().col(2)
+        if all(a @ p.X_OG.rotation().col(2) < np.cos(angle) for p in picked):
+            picked.append(g)
+        else:
+            rest.append(g)
+    return picked + rest
+
+
+def pre_grasp(X_WG: RigidTransform, distance: float = APPROACH) -> RigidTransform:
+    """The tcp `distance` back along its approach from X_WG."""
+    return RigidTransform(X_WG.rotation(), X_WG.translation() - distance * X_WG.rotation().col(2))
+
+
+PAD_HALF_WIDTH = 0.01  # m from the tcp to the closed fingers' front (the pads' x extent)
+PRESS = 0.004  # m a push aims past the surface, so that the finger presses on it
+
+
+def _closed_finger_points() -> np.ndarray:
+    """Sample points of the closed fingers (tcp frame)."""
+    x, y, z = np.meshgrid(np.linspace(-PAD_HALF_WIDTH, PAD_HALF_WIDTH, 3),
+                          np.linspace(-0.012, 0.012, 3), np.linspace(-0.05, 0.015, 8))
+    return np.column_stack([x.ravel(), y.ravel(), z.ravel()])
+
+
+def push_point(mesh: trimesh.Trimesh, p: np.ndarray, d: np.ndarray,
+               radius: float = 0.008) -> np.ndarray:
+    """Where a finger pushing along `d` through `p` first meets the surface: of the mesh's
+    surface samples within `radius` of that line, the one farthest against the push (a
+    reconstructed mesh may have holes a ray would pass through)."""
+    samples, _ = trimesh.sample.sample_surface_even(mesh, 4000, seed=0)
+    rel = np.asarray(samples) - p
+    along = rel @ d
+    lateral = np.linalg.norm(rel - np.outer(along, d), axis=1)
+    near = lateral < radius
+    if not near.any():
+        return p
+    k = np.flatnonzero(near)[np.argmin(along[near])]
+    return p + along[k] * d
+
+
+def push_contacts(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, push_O, *,
+                  approaches: int = 16, limit: int = 12) -> list[Grasp]:
+    """Fingertip contacts for an object the hand pushes rather than holds (a faucet lever
+    beside its spout leaves no room to pinch it). `push_O` is the direction the contact
+    location moved in the demonstration (object frame): the closed fingers' front goes on
+    the surface on the side it was pushed from (found by a ray cast toward the location
+    against the push), facing along the push, and slides in square to it without touching
+    the mesh before it arrives. Best first: approaching from above."""
+    query = MeshQuery(mesh)
+    d = np.asarray(push_O, float)
+    d /= max(np.linalg.norm(d), 1e-12)
+    c = push_point(mesh, np.asarray(contact_O, float), d)
+    n = -d  # the side the finger comes from
+    down_O = X_WO.rotation().inverse().multiply([0.0, 0.0, -1.0])
+    u = np.cross(n, [0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    fingers = _closed_finger_points()
+    out = []
+    for k in range(approaches):
+        a = np.cos(2 * np.pi * k / approaches) * u + np.sin(2 * np.pi * k / approaches) * v
+        x = -n
+        R = RotationMatrix(np.column_stack([x, np.cross(a, x), a]))
+        X_OG = RigidTransform(R, c + (PAD_HALF_WIDTH - PRESS) * n)
+        # sliding in backed off from the surface (the last move presses onto it)
+        path = np.vstack([X_OG.multiply((fingers - [PRESS + 2 * FINGER_CLEARANCE, 0, s]).T).T
+                          for s in np.linspace(0.0, APPROACH, 7)])
+        if query.distance(path).min() < FINGER_CLEARANCE:
+            continue
+        out.append(Grasp(X_OG, 0.0, float(a @ down_O), push=True))
+    return sorted(out, key=lambda g: -g.score)[:limit]

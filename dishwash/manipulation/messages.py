@@ -1,0 +1,52 @@
+"""What the execution systems pass each other on their abstract ports.
+
+Every message is frozen: a stage's output changes only when the PolicyExecutor's latched state
+changes, so Drake's cache computes each plan once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.math import RigidTransform
+from pydrake.trajectories import Trajectory
+
+
+@dataclass(frozen=True)
+class MeshBody:
+    """A reconstructed rigid body for planning: its convex parts (OBJ files in the body's own
+    frame B), where it is (X_PB, in its parent), and its parent: "world" or "hand" (the tcp
+    frame of a held object)."""
+
+    name: str
+    parts: tuple = ()
+    X_PB: RigidTransform = field(default_factory=RigidTransform)
+    parent: str = "world"
+
+
+@dataclass(frozen=True)
+class TimedTrajectory:
+    """A joint trajectory q(t) (7 rows) that starts at `start_time` (sim time), with the hand
+    held at `opening` (m) under `force` (N) while it runs. `step` names the executor step it
+    belongs to; `failure` is set (and `trajectory` is None) when no plan was found."""
+
+    step: int = -1
+    start_time: float = 0.0
+    trajectory: Trajectory | None = None
+    opening: float = 0.08
+    force: float = 40.0
+    failure: str | None = None
+
+    @property
+    def duration(self) -> float:
+        if self.trajectory is None:
+            return 0.0
+        return self.trajectory.end_time() - self.trajectory.start_time()
+
+    def q(self, t: float) -> np.ndarray:
+        """Position at sim time t (held at the ends)."""
+        traj = self.trajectory
+        s = min(max(t - self.start_time + traj.start_time(), traj.start_time()),
+                traj.end_time())
+        return traj.value(s).ravel()

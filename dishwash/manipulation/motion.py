@@ -1,0 +1,266 @@
+"""The IkSolver and the RrtConnectPlanner systems (paper step k), over the algorithms of
+`planning` and the reconstructed-mesh models of `planning_model`.
+
+IkSolver: for the executor's step, joint configurations for the hand's tcp. A reach tries
+the proposals in turn and, in each, the grasp candidates best first; a grasp is taken only
+if it also carries the object along the whole maintained contact that follows (checked on a
+few of its key poses), so the robot does not pick up a bowl it then cannot rinse. A follow
+solves IK along the object's key poses in the hand. RrtConnectPlanner links the step's start
+configuration to the IK solutions by RRT-Connect where they are not already joined, and
+checks every segment at fine resolution. Either reports a motion planning failure when no
+proposal works.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, replace
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import LeafSystem
+
+from dishwash.manipulation.grasps import Grasp
+from dishwash.manipulation.planning import rrt_connect, solve_ik_path
+from dishwash.manipulation.planning_model import build_planning_model
+from dishwash.manipulation.retiming import JointPath
+
+logger = logging.getLogger(__name__)
+
+FEASIBILITY_POSES = 6  # key poses of the maintained contact checked while choosing a grasp
+MAX_TRIES = 24  # (proposal, grasp) pairs tried for one reach
+PADDING = 0.003  # m kept between the robot and the reconstructed kitchen
+
+
+@dataclass(frozen=True, eq=False)
+class IkPlan:
+    """The IkSolver's answer for step `step`: configurations `q` (N x 7) in order, the grasp
+    it chose (object frame of the request's first pose), and `failure` when none."""
+
+    step: int = -1
+    q: np.ndarray | None = None
+    grasp: Grasp | None = None
+    failure: str | None = None
+    tried: int = 0
+
+
+class _Models:
+    """Planning models by (bodies, touching, opening): built once per step (a memo)."""
+
+    def __init__(self, X_WBase: RigidTransform):
+        self._X_WBase = X_WBase
+        self._memo: dict = {}
+
+    def get(self, bodies: tuple, touching: tuple = (), opening: float = 0.08):
+        key = (tuple((b.name, b.parent, tuple(np.round(b.X_PB.GetAsMatrix4(), 6).ravel()))
+                     for b in bodies), tuple(touching), round(opening, 4))
+        if key not in self._memo:
+            if len(self._memo) > 8:
+                self._memo.clear()
+            self._memo[key] = build_planning_model(
+                X_WBase=self._X_WBase, bodies=bodies, opening=opening, touching=touching,
+                padding=PADDING)
+        return self._memo[key]
+
+
+def _without_held(bodies: tuple) -> tuple:
+    return tuple(b for b in bodies if b.parent != "hand")
+
+
+def _subsample(items: list, n: int) -> list:
+    if len(items) <= n:
+        return list(items)
+    return [items[int(round(i))] for i in np.linspace(0, len(items) - 1, n)]
+
+
+def plan_ik(request, proposals: list, models: _Models, rng: np.random.Generator) -> IkPlan:
+    """The IkSolver's algorithm for one PlanRequest."""
+    step = request.step
+    if request.kind == "hold":
+        return IkPlan(step, np.asarray([request.q_start]))
+    if request.kind == "move":
+        model = models.get(_without_held(request.bodies), request.touching,
+                           request.opening)
+        X = model.X_WG(request.q_start)
+        goals = list(request.tcp_goals)
+        if request.retreat > 0:
+            goals.insert(0, RigidTransform(X.rotation(), X.translation()
+                                           - request.retreat * X.rotation().col(2)))
+        if not goals:
+            return IkPlan(step, np.asarray([request.q_start]))
+        r = solve_ik_path(model, goals, request.q_start, rng=rng, min_distance=0.0)
+        if not r.success:
+            return IkPlan(step, failure=f"motion planning: IK for the retreat ({r.reason})")
+        return IkPlan(step, np.asarray(r.q))
+    if request.kind == "reach":
+        return _plan_reach(request, proposals, models, rng)
+    if request.kind == "follow":
+        return _plan_follow(request, proposals, models, rng)
+    return IkPlan(step, failure=f"other: unknown request kind {request.kind!r}")
+
+
+def _plan_reach(request, proposals, models, rng) -> IkPlan:
+    X_ref = request.poses[0].X_WO
+    tried = 0
+    reasons = []
+    for proposal in proposals:
+        X_WO = proposal.poses[0].X_WO
+        for grasp in request.grasps:
+            if tried >= MAX_TRIES:
+                break
+            tried += 1
+            reach_model = models.get(request.bodies, request.touching, grasp.opening)
+            X_OG = proposal.grip().multiply(grasp.X_OG)
+            X_WG = X_WO.multiply(X_OG)
+            r = solve_ik_path(reach_model, grasp.approach(X_WG), request.q_start, rng=rng,
+                              starts=4)
+            if not r.success:
+                reasons.append(r.reason)
+                continue
+            follow = [k.X_WO.multiply(X_OG) for k in proposal.poses[1:]]
+            if follow:
+                carry = models.get(_without_held(request.bodies), request.touching,
+                                   max(grasp.width, 0.0))
+                f = solve_ik_path(carry, _subsample(follow, FEASIBILITY_POSES), r.q[-1],
+                                  rng=rng, starts=1, max_jump=2.5, min_distance=0.0)
+                if not f.success:
+                    reasons.append(f"carrying: {f.reason}")
+                    continue
+            # the grasp in the request's frame (the start pose is never tilted)
+            X_OG = X_ref.inverse().multiply(X_WO).multiply(X_OG)
+            logger.info("reach: proposal turn %.0f deg, grasp %d tried", np.degrees(
+                proposal.turn), tried)
+            return IkPlan(request.step, np.asarray(r.q), replace(grasp, X_OG=X_OG), tried=tried)
+    why = max(set(reasons), key=reasons.count) if reasons else "no proposal"
+    return IkPlan(request.step, failure=f"motion planning: no proposal reaches {request.label} "
+                  f"({tried} tried; mostly {why})", tried=tried)
+
+
+def _plan_follow(request, proposals, models, rng) -> IkPlan:
+    grasp = request.grasps[0]
+    model = models.get(_without_held(request.bodies), request.touching, grasp.width)
+    reasons = []
+    for n, proposal in enumerate(proposals[:MAX_TRIES]):
+        poses = [k.X_WO.multiply(proposal.grip()).multiply(grasp.X_OG)
+                 for k in proposal.poses]
+        r = solve_ik_path(model, poses, request.q_start, rng=rng, starts=1, max_jump=1.0,
+                          min_distance=0.0)
+        if r.success:
+            return IkPlan(request.step, np.asarray(r.q), grasp, tried=n + 1)
+        reasons.append(f"{r.reason} at key pose {r.failed_index}")
+    return IkPlan(request.step, failure="motion planning: no proposal carries the object "
+                  f"({len(reasons)} tried; first: {reasons[0] if reasons else 'none'})",
+                  tried=len(reasons))
+
+
+class IkSolver(LeafSystem):
+    """IK for the executor's current step (see the module docstring).
+
+    .. pydrake_system::
+
+        name: IkSolver
+        input_ports:
+        - request
+        - proposals
+        output_ports:
+        - plan
+
+    `plan` is an `IkPlan`; the collision model is built from the request's reconstructed
+    meshes (never the true kitchen).
+    """
+
+    def __init__(self, X_WBase: RigidTransform, seed: int = 0):
+        super().__init__()
+        self._models, self._seed = _Models(X_WBase), seed
+        self._request = self.DeclareAbstractInputPort("request", AbstractValue.Make(object()))
+        self._proposals = self.DeclareAbstractInputPort("proposals",
+                                                        AbstractValue.Make((-1, [])))
+        self.DeclareAbstractOutputPort("plan", lambda: AbstractValue.Make(IkPlan()),
+                                       self._calc)
+
+    @property
+    def models(self) -> _Models:
+        return self._models
+
+    def _calc(self, context, output) -> None:
+        request = self._request.Eval(context)
+        _, proposals = self._proposals.Eval(context)
+        rng = np.random.default_rng([self._seed, max(request.step, 0)])
+        try:
+            output.set_value(plan_ik(request, proposals, self._models, rng))
+        except Exception as e:  # reported as the step's failure
+            logger.exception("IK failed")
+            output.set_value(IkPlan(request.step, failure=f"other: IK: {e}"))
+
+
+def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) -> JointPath:
+    """The RrtConnectPlanner's algorithm: a joint path for the step."""
+    message = dict(step=request.step, start_time=request.start_time, opening=request.opening,
+                   force=request.force, min_duration=request.min_duration)
+    if plan.step != request.step:
+        return JointPath(**message, failure="other: the IK plan is for another step")
+    if plan.failure is not None:
+        return JointPath(**message, failure=plan.failure)
+    q = np.asarray(plan.q)
+    if request.kind == "hold":
+        return JointPath(**message, waypoints=q[:1])
+    opening = request.opening
+    if request.kind == "follow":
+        opening = plan.grasp.width
+    elif request.kind == "reach":  # the hand opens only as far as the grasp needs
+        opening = message["opening"] = plan.grasp.opening
+    model = models.get(_without_held(request.bodies) if request.kind == "follow"
+                       else request.bodies, request.touching, opening)
+    path = [np.asarray(request.q_start)]
+    first = q[0]
+    if not model.edge_free(request.q_start, first):
+        link = rrt_connect(model, request.q_start, first, rng=rng)
+        if link is None:
+            return JointPath(**message, failure=f"motion planning: no path to {request.label}")
+        path += list(link[1:])
+    else:
+        path.append(first)
+    path += list(q[1:])
+    if request.kind == "move" and request.q_goal is not None:
+        home = rrt_connect(model, path[-1], request.q_goal, rng=rng)
+        if home is None:
+            return JointPath(**message, failure="motion planning: no path home")
+        path += list(home[1:])
+    return JointPath(**message, waypoints=np.asarray(path))
+
+
+class RrtConnectPlanner(LeafSystem):
+    """Joint paths for the executor's step: RRT-Connect over SceneGraphCollisionChecker on
+    the reconstructed meshes, with the held object attached to the hand.
+
+    .. pydrake_system::
+
+        name: RrtConnectPlanner
+        input_ports:
+        - request
+        - plan
+        output_ports:
+        - path
+
+    `path` is a `JointPath` for the ToppraRetimer (with `failure` set when no path exists).
+    """
+
+    def __init__(self, models: _Models, seed: int = 0):
+        super().__init__()
+        self._models, self._seed = models, seed
+        self._request = self.DeclareAbstractInputPort("request", AbstractValue.Make(object()))
+        self._plan = self.DeclareAbstractInputPort("plan", AbstractValue.Make(IkPlan()))
+        self.DeclareAbstractOutputPort("path", lambda: AbstractValue.Make(JointPath()),
+                                       self._calc)
+
+    def _calc(self, context, output) -> None:
+        request = self._request.Eval(context)
+        rng = np.random.default_rng([self._seed, max(request.step, 0), 1])
+        try:
+            output.set_value(plan_path(request, self._plan.Eval(context), self._models, rng))
+        except Exception as e:
+            logger.exception("planning failed")
+            output.set_value(JointPath(step=request.step, start_time=request.start_time,
+                                       failure=f"other: planning: {e}"))
+

@@ -1,0 +1,230 @@
+"""Perception at execution time (paper steps b-e, on the station's live cameras).
+
+The same vision functions that learned the policy look at the execution scene: each
+camera's depth is deprojected and fused, the robot's own points are taken out using its
+known geometry at the measured configuration, the prompted objects are segmented and their
+clouds split as in learning, and each object is posed by ICP against the policy's model of
+it. The scene without the objects and the robot becomes the environment cloud the planner's
+collision model is built from. Nothing here reads ground truth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+from pydrake.common.value import AbstractValue
+from pydrake.geometry import Box, Capsule, Cylinder, Sphere
+from pydrake.math import RigidTransform
+from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.sensors import ImageDepth16U, ImageRgba8U
+
+from dishwash.recording.format import CameraInfo
+from dishwash.vision.fusion import Cloud, Workspace, fuse
+from dishwash.vision.models import Model, environment_model
+from dishwash.vision.object_clouds import object_clouds
+from dishwash.vision.pose import PoseEstimate, estimate_pose
+from dishwash.vision.segmentation import color_word
+from dishwash.world.fr3 import FINGER_JOINTS, FR3_JOINTS, add_fr3_and_hand
+
+ROBOT_MARGIN = 0.025  # m: points this close to the robot's geometry are the robot's
+SMOOTH = 5  # px, as in learning
+MODEL_POINTS = 3000
+MIN_POINTS = 30  # an object seen with fewer points is not seen
+PRIOR_SLACK = 0.03  # fitness a pose near the prior may give up to a global estimate
+
+
+class PerceptionError(RuntimeError):
+    """An object the policy needs is not in the scene (or cannot be posed)."""
+
+
+def model_cloud(mesh_path, points: int = MODEL_POINTS, seed: int = 0) -> Cloud:
+    """Points on a policy model's surface, in its frame O."""
+    mesh = trimesh.load(mesh_path, force="mesh")
+    p, _ = trimesh.sample.sample_surface_even(mesh, points, seed=seed)
+    return Cloud(np.asarray(p, float), np.full((len(p), 3), 0.5))
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ab = b - a
+    s = np.clip(((p - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(p - (a + s[:, None] * ab), axis=1)
+
+
+def _shape_distance(shape, p_G: np.ndarray) -> np.ndarray:
+    """Distance from points (in the geometry's frame) to a primitive shape (<= 0 inside)."""
+    if isinstance(shape, Sphere):
+        return np.linalg.norm(p_G, axis=1) - shape.radius()
+    if isinstance(shape, (Capsule, Cylinder)):  # a cylinder as its enclosing capsule
+        h = shape.length() / 2
+        return _segment_distance(p_G, np.array([0, 0, -h]), np.array([0, 0, h])) - \
+            shape.radius()
+    if isinstance(shape, Box):
+        q = np.abs(p_G) - np.array([shape.width(), shape.depth(), shape.height()]) / 2
+        return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0)
+    raise TypeError(f"robot geometry {type(shape).__name__} is not a primitive")
+
+
+class RobotGeometry:
+    """The FR3 and its hand as the robot knows them (their collision primitives), to tell
+    the robot's own points in a cloud."""
+
+    def __init__(self, X_WBase: RigidTransform):
+        builder = DiagramBuilder()
+        self._plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
+        self._fr3, self._hand = add_fr3_and_hand(self._plant, X_WBase)
+        self._plant.Finalize()
+        inspector = scene_graph.model_inspector()
+        self._geometries = []
+        for inst in (self._fr3, self._hand):
+            for i in self._plant.GetBodyIndices(inst):
+                body = self._plant.get_body(i)
+                for g in self._plant.GetCollisionGeometriesForBody(body):
+                    self._geometries.append((body, inspector.GetShape(g),
+                                             inspector.GetPoseInFrame(g)))
+        self._diagram = builder.Build()  # keeps the plant alive
+        self._context = self._plant.CreateDefaultContext()
+
+    def near(self, points_W: np.ndarray, q_arm, opening: float,
+             margin: float = ROBOT_MARGIN) -> np.ndarray:
+        """Which points lie within `margin` of the robot at (q_arm, opening)."""
+        plant, ctx = self._plant, self._context
+        for name, value in zip(FR3_JOINTS, q_arm, strict=True):
+            plant.GetJointByName(name, self._fr3).set_angle(ctx, float(value))
+        for name in FINGER_JOINTS:
+            plant.GetJointByName(name, self._hand).set_translation(ctx, opening / 2)
+        near = np.zeros(len(points_W), bool)
+        if not len(points_W):
+            return near
+        for body, shape, X_BG in self._geometries:
+            X_WG = plant.EvalBodyPoseInWorld(ctx, body).multiply(X_BG)
+            p_G = X_WG.inverse().multiply(points_W.T).T
+            near |= _shape_distance(shape, p_G) < margin
+        return near
+
+
+@dataclass(frozen=True)
+class SceneObservation:
+    """What the cameras show at `time`: each object's pose (None where it is not seen,
+    with the reason in `missing`), the object clouds, and the environment cloud (the scene
+    without the objects and the robot, world frame)."""
+
+    time: float = 0.0
+    poses: dict = field(default_factory=dict)  # name -> PoseEstimate
+    clouds: dict = field(default_factory=dict)  # name -> Cloud
+    environment: Model | None = None
+    missing: dict = field(default_factory=dict)  # name -> why
+
+
+def perceive(views: dict[str, tuple[np.ndarray, np.ndarray]], cameras: list[CameraInfo],
+             segmenter, prompts: dict[str, str], models: dict[str, Cloud],
+             robot_near, workspace: Workspace, previous: dict | None = None,
+             priors: dict | None = None, time: float = 0.0,
+             stride: int = 1) -> SceneObservation:
+    """One look at the scene. `views` maps each camera to (rgb, depth in m); `robot_near`
+    tells the robot's points; `models` holds the policy's object model clouds (frame O);
+    `previous` the last estimates to track from, `priors` orientations to start from."""
+    previous, priors = previous or {}, priors or {}
+    keys = {o: color_word(p) or o for o, p in prompts.items()}
+    masks = {}
+    for cam in cameras:
+        rgb = views[cam.name][0]
+        many = getattr(segmenter, "segment_many", None)
+        masks[cam.name] = many(rgb, prompts, camera=cam.name) if many else {
+            o: segmenter.segment(rgb, p, camera=cam.name, frame=0) for o, p in prompts.items()}
+    depths = {c.name: views[c.name][1] for c in cameras}
+    last = {o: e.X_WO.translation() for o, e in previous.items()}
+    clouds = object_clouds(depths, cameras, masks, keys, last, workspace, stride=stride,
+                           anchors={"lever": "outlet"}, smooth=dict.fromkeys(prompts, SMOOTH))
+    clouds = {o: Cloud(c.points[~robot_near(c.points)], c.colors[~robot_near(c.points)])
+              for o, c in clouds.items()}
+    scene = fuse([(depths[c.name], c.K, c.X_WC, views[c.name][0], None, 2) for c in cameras],
+                 workspace, voxel=0.01)
+    scene = Cloud(scene.points[~robot_near(scene.points)], scene.colors[~robot_near(scene.points)])
+    environment = environment_model(scene, [c for c in clouds.values() if len(c)])
+    poses, missing = {}, {}
+    for name, model in models.items():
+        cloud = clouds.get(name, Cloud())
+        if len(cloud) < MIN_POINTS:
+            missing[name] = f"{prompts[name]!r} not seen ({len(cloud)} points)"
+            continue
+        est = _pose(model, cloud, previous.get(name), priors.get(name))
+        if not est.ok:
+            missing[name] = f"{prompts[name]!r} could not be posed (fitness {est.fitness:.2f})"
+            continue
+        poses[name] = est
+    return SceneObservation(time, poses, clouds, environment, missing)
+
+
+def _pose(model: Cloud, cloud: Cloud, previous, prior) -> PoseEstimate:
+    """The object's pose: a global estimate, or the prior orientation (how the object stood
+    in the demonstration) placed on the cloud and refined, when that fits about as well
+    (a box-shaped lever fits equally well turned about its long axis; the prior breaks the
+    tie)."""
+    best = estimate_pose(model, cloud, previous, prior=prior)
+    if prior is None:
+        return best
+    R = prior.rotation()
+    X0 = RigidTransform(R, cloud.points.mean(axis=0) - R.multiply(model.points.mean(axis=0)))
+    near = estimate_pose(model, cloud, PoseEstimate(X0, 1.0, 0.0, True))
+    return near if near.tracked and near.fitness >= best.fitness - PRIOR_SLACK else best
+
+
+class ScenePerception(LeafSystem):
+    """The execution scene, perceived on demand from the station's cameras.
+
+    .. pydrake_system::
+
+        name: ScenePerception
+        input_ports:
+        - camera0.rgb_image
+        - camera0.depth_image
+        - ...
+        - fr3.position_measured
+        - hand.state_measured
+        output_ports:
+        - scene
+
+    Depth images are uint16 in the cameras' depth unit (as the station and the hardware
+    give them). `scene` is a `SceneObservation`; it is evaluated only when the
+    PolicyExecutor looks (at its discrete events), so the cameras render only then. The
+    poses are fresh estimates, started from `priors` (object poses, e.g. where each stood
+    in the demonstration) where those fit as well as a global alignment.
+    """
+
+    def __init__(self, cameras: list[CameraInfo], segmenter, prompts: dict[str, str],
+                 models: dict[str, Cloud], X_WBase: RigidTransform,
+                 workspace: Workspace | None = None, stride: int = 1,
+                 priors: dict | None = None):
+        super().__init__()
+        self._priors = dict(priors or {})
+        self._cameras, self._segmenter = cameras, segmenter
+        self._prompts, self._models = dict(prompts), dict(models)
+        self._workspace, self._stride = workspace or Workspace(), stride
+        self._robot = RobotGeometry(X_WBase)
+        self._rgb, self._depth = {}, {}
+        for cam in cameras:
+            self._rgb[cam.name] = self.DeclareAbstractInputPort(
+                f"{cam.name}.rgb_image", AbstractValue.Make(ImageRgba8U()))
+            self._depth[cam.name] = self.DeclareAbstractInputPort(
+                f"{cam.name}.depth_image", AbstractValue.Make(ImageDepth16U()))
+        self._q_port = self.DeclareVectorInputPort("fr3.position_measured", 7)
+        self._hand_port = self.DeclareVectorInputPort("hand.state_measured", 2)
+        self.DeclareAbstractOutputPort("scene", lambda: AbstractValue.Make(SceneObservation()),
+                                       self._calc)
+
+    def _calc(self, context, output) -> None:
+        views = {}
+        for cam in self._cameras:
+            rgb = np.asarray(self._rgb[cam.name].Eval(context).data)[:, :, :3]
+            raw = np.asarray(self._depth[cam.name].Eval(context).data)[:, :, 0]
+            views[cam.name] = (rgb, raw.astype(np.float32) * np.float32(cam.depth_unit))
+        q = self._q_port.Eval(context)
+        opening = float(self._hand_port.Eval(context)[0])
+        output.set_value(perceive(
+            views, self._cameras, self._segmenter, self._prompts, self._models,
+            lambda p: self._robot.near(p, q, opening), self._workspace,
+            priors=self._priors, time=context.get_time(), stride=self._stride))
+

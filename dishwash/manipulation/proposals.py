@@ -1,0 +1,138 @@
+"""Alternative desired object poses (paper step j).
+
+The demonstrated object trajectory may not suit the robot: a pose the human's wrist reached
+can be out of the arm's reach, or the grasp on a bowl's rim can face away from the robot.
+`propose` offers alternatives that keep every contact relation of the demonstration:
+
+- about a symmetry axis (a bowl about its z axis), a full turn in steps: the object looks
+  the same, so its trajectory and its contacts with the water, the rack and the counter do
+  not change; the grasp moves round the rim;
+- small angles about the other axes, on the poses in the air only (those that touch the
+  environment at the start or the end stay as they are, so the dish still stands on its
+  base), as long as the pose still touches what it touched (the water: the stream still
+  falls on the same spot of the dish, within 2 cm).
+
+The first proposal is always the demonstration itself; the rest follow in order of how
+little they change it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.systems.framework import LeafSystem
+
+TURN_STEPS = 12  # about a symmetry axis: every 30 degrees
+TILTS = np.radians([-10.0, 10.0])  # about the other axes, on the poses in the air
+
+
+@dataclass(frozen=True)
+class KeyPose:
+    """One timed pose of the object trajectory and what the object touches there."""
+
+    time: float
+    X_WO: RigidTransform
+    touching: tuple = ()  # e.g. ("environment",), ("water",)
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """An object trajectory (`poses`: where the object itself is to be) and `turn`, the
+    angle about its symmetry axis at which the hand is to hold it: for a bowl the same
+    trajectory, held elsewhere on its rim."""
+
+    poses: tuple  # of KeyPose
+    turn: float = 0.0  # rad about the symmetry axis
+    tilt: tuple = (0.0, 0.0)  # rad about the object's x and y axes, in the air
+
+    @property
+    def change(self) -> float:
+        return abs(np.arctan2(np.sin(self.turn), np.cos(self.turn))) + sum(map(abs, self.tilt))
+
+    def grip(self) -> RigidTransform:
+        """X_OO': the frame the grasp is given in, turned about the symmetry axis."""
+        return RigidTransform(RotationMatrix.MakeZRotation(self.turn))
+
+
+def tilted(X_WO: RigidTransform, tilt: tuple, centre_O: np.ndarray) -> RigidTransform:
+    """X_WO tilted about its own x and y axes through `centre_O` (the dish's middle stays
+    where it was)."""
+    if not any(tilt):
+        return X_WO
+    R_tilt = RotationMatrix(RollPitchYaw(tilt[0], tilt[1], 0.0))
+    c_W = X_WO.multiply(centre_O)
+    R = X_WO.rotation().multiply(R_tilt)
+    return RigidTransform(R, c_W - R.multiply(centre_O))
+
+
+def keeps_contacts(original: KeyPose, proposed: RigidTransform, stream_xy,
+                   tolerance: float = 0.02) -> bool:
+    """A pose in the water keeps the stream on the same spot of the dish: the point of the
+    dish that the stream's axis crossed (at the dish's height) stays within `tolerance` of
+    the axis."""
+    if "water" not in original.touching or stream_xy is None:
+        return True
+    X = original.X_WO
+    s_W = np.array([stream_xy[0], stream_xy[1], X.translation()[2]])
+    s_new = proposed.multiply(X.inverse().multiply(s_W))
+    return bool(np.hypot(s_new[0] - stream_xy[0], s_new[1] - stream_xy[1]) <= tolerance)
+
+
+def propose(poses: list[KeyPose], symmetry: str, centre_O=(0.0, 0.0, 0.03),
+            stream_xy=None, tilt: bool = True) -> list[Proposal]:
+    """The demonstration first, then its alternatives (see the module docstring); no tilts
+    when `tilt` is False (a lever turns on its hinge only). `stream_xy` is where the water
+    stream falls (its axis), for the contact check."""
+    centre_O = np.asarray(centre_O, float)
+    turns = [0.0]
+    if symmetry == "z":
+        steps = 2 * np.pi * np.arange(1, TURN_STEPS) / TURN_STEPS
+        turns += sorted(steps, key=lambda a: abs(np.arctan2(np.sin(a), np.cos(a))))
+    tilts = [(0.0, 0.0)]
+    if tilt:
+        tilts += [(a, 0.0) for a in TILTS] + [(0.0, a) for a in TILTS]
+    out = []
+    for angles in tilts:
+        new = []
+        for k in poses:
+            in_air = "environment" not in k.touching
+            X = tilted(k.X_WO, angles, centre_O) if in_air else k.X_WO
+            if not keeps_contacts(k, X, stream_xy):
+                break
+            new.append(KeyPose(k.time, X, k.touching))
+        else:
+            out += [Proposal(tuple(new), float(turn), angles) for turn in turns]
+    return sorted(out, key=lambda p: p.change)
+
+
+class PoseProposer(LeafSystem):
+    """Alternative object trajectories for the executor's current request.
+
+    .. pydrake_system::
+
+        name: PoseProposer
+        input_ports:
+        - request
+        output_ports:
+        - proposals
+
+    `request` is the PolicyExecutor's `PlanRequest` (its key poses, the object's symmetry,
+    whether it may be tilted, where the perceived water stream falls); `proposals` is (step,
+    [Proposal]), the demonstrated trajectory first. Poses are object poses in the world
+    frame.
+    """
+
+    def __init__(self):
+        super().__init__()
+        self._request = self.DeclareAbstractInputPort("request", AbstractValue.Make(object()))
+        self.DeclareAbstractOutputPort("proposals", lambda: AbstractValue.Make((-1, [])),
+                                       self._calc)
+
+    def _calc(self, context, output) -> None:
+        r = self._request.Eval(context)
+        output.set_value((r.step, propose(list(r.poses), r.symmetry,
+                                          stream_xy=r.stream_xy, tilt=r.tilt)
+                          if r.poses else []))

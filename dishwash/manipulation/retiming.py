@@ -1,0 +1,347 @@
+"""Time-optimal retiming of joint-space paths under the FR3's velocity and acceleration limits.
+
+`retime` runs Drake's `Toppra` on a geometric path q(s) and returns q(t) as a
+`PathParameterizedTrajectory` that starts at t = 0, at rest, and ends at rest. `path_through`
+makes such a path through joint waypoints. `ToppraRetimer` does both inside a Diagram: a
+`JointPath` in, a `TimedTrajectory` out.
+
+Toppra's profile is bang-bang: it rides the limits it is given. It is therefore given the limits
+scaled by `margin` (0.95), and the result is checked by dense sampling against the true limits
+(and slowed uniformly if the check finds an excess that Toppra's grid missed). Its acceleration
+jumps between grid points; `FrankaPdCommand` (command.py) smooths those jumps to the FR3's jerk
+limit.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from functools import cache
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.multibody.optimization import CalcGridPointsOptions, Toppra
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import RevoluteJoint, SpatialInertia, UnitInertia
+from pydrake.systems.framework import LeafSystem
+from pydrake.trajectories import PathParameterizedTrajectory, PiecewisePolynomial, Trajectory
+
+from dishwash.manipulation.messages import TimedTrajectory
+from dishwash.world.fr3 import ACCELERATION_LIMIT, joint_limits, make_control_plant
+
+logger = logging.getLogger(__name__)
+
+#: Uniform grids tried, in order, when Toppra finds no solution on its own default grid.
+UNIFORM_GRIDS = (100, 200, 400)
+#: The fraction of the limits Toppra plans to.
+MARGIN = 0.95
+#: How long a path that does not move is held (one 1 kHz tick), unless min_duration is longer.
+HOLD_DURATION = 1e-3
+_JUMP_TOLERANCE = 1e-6  # relative jump of a derivative at a break that counts
+_KINK_OFFSET = 1e-6  # of the piece's length: the grid point just before a kink
+_STILL_TOLERANCE = 1e-12  # rad: a path (or piece) that moves less than this does not move
+
+
+class RetimingError(ValueError):
+    """Toppra found no time parameterization of the path on any grid."""
+
+
+@dataclass(frozen=True)
+class Retimed:
+    """A retimed path. `trajectory` is q(t) over [0, duration]; `grid` names the Toppra grid
+    that solved it ("default", "uniform-<n>", or "none" for a path that does not move);
+    `optimal_duration` is the fastest duration within the limits (duration is longer only when
+    min_duration asked for it)."""
+
+    trajectory: Trajectory
+    duration: float
+    grid: str
+    optimal_duration: float
+
+
+@dataclass(frozen=True, eq=False)
+class JointPath:
+    """What the planner hands the retimer: a collision-free path through `waypoints` (N x 7
+    joint positions, rad) for executor step `step`, to start at sim time `start_time` and take
+    at least `min_duration` (s), with the hand at `opening` (m) under `force` (N). `failure` is
+    set (and the waypoints are meaningless) when no path was found."""
+
+    step: int = -1
+    start_time: float = 0.0
+    waypoints: np.ndarray = field(default_factory=lambda: np.zeros((1, 7)))
+    min_duration: float = 0.0
+    opening: float = 0.08
+    force: float = 40.0
+    failure: str | None = None
+
+    def __post_init__(self):
+        waypoints = np.array(self.waypoints, dtype=float, ndmin=2)
+        if waypoints.ndim != 2 or waypoints.shape[1] != 7 or len(waypoints) == 0:
+            raise ValueError(f"JointPath.waypoints must be N x 7 (N >= 1), got shape "
+                             f"{np.shape(self.waypoints)}")
+        if not np.all(np.isfinite(waypoints)):
+            raise ValueError("JointPath.waypoints must be finite")
+        if not (np.isfinite(self.min_duration) and self.min_duration >= 0):
+            raise ValueError(f"JointPath.min_duration must be >= 0, got {self.min_duration}")
+        waypoints.flags.writeable = False
+        object.__setattr__(self, "waypoints", waypoints)
+
+
+def path_through(waypoints: np.ndarray) -> PiecewisePolynomial:
+    """A smooth (C1) path through joint waypoints (N x dof), parameterized by cumulative
+    joint-space distance (rad), with zero tangents at both ends.
+
+    It is Drake's shape-preserving cubic (`CubicShapePreserving`): between two waypoints each
+    joint moves monotonically, so the path stays in the box the two span and within the joint
+    limits whenever the waypoints are (a C2 spline bulges out, by more than a radian for random
+    waypoints). It still leaves the straight segments between waypoints. Two waypoints give the
+    straight line between them; consecutive duplicates are dropped; a single waypoint (or only
+    duplicates) gives a path of length zero over [0, 1], which `retime` holds still."""
+    q = np.array(waypoints, dtype=float, ndmin=2)
+    if q.ndim != 2 or len(q) == 0 or not np.all(np.isfinite(q)):
+        raise ValueError(f"waypoints must be a finite N x dof array (N >= 1), got shape "
+                         f"{np.shape(waypoints)}")
+    steps = np.linalg.norm(np.diff(q, axis=0), axis=1)
+    q = q[np.concatenate([[True], steps > _STILL_TOLERANCE])]
+    if len(q) == 1:
+        return PiecewisePolynomial.FirstOrderHold([0.0, 1.0], np.column_stack([q[0], q[0]]))
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
+    if len(q) == 2:
+        return PiecewisePolynomial.CubicHermite(s, q.T, np.zeros_like(q.T))
+    return PiecewisePolynomial.CubicShapePreserving(s, q.T, zero_end_point_derivatives=True)
+
+
+def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
+           min_duration: float = 0.0, margin: float = MARGIN,
+           uniform_grids: tuple[int, ...] = UNIFORM_GRIDS) -> Retimed:
+    """The fastest traversal of `path` (q(s), one row per joint, over any interval of s) that
+    starts and ends at rest and keeps |dq/dt| <= velocity_limits and |d²q/dt²| <=
+    acceleration_limits (scalars or one per joint), stretched uniformly in time to
+    `min_duration` if it is faster than that.
+
+    Toppra plans to `margin` times the limits, first on its default grid
+    (`Toppra.CalcGridPoints`), then on each uniform grid of `uniform_grids` points in turn;
+    either way with grid points added on both sides of each break where d²q/ds² jumps.
+    A `PiecewisePolynomial` path whose tangent dq/ds jumps at a break (a first-order hold
+    through waypoints) is retimed piece by piece, stopping at each such corner. The result is
+    checked against the limits between grid points and slowed uniformly if it exceeds them.
+    Raises RetimingError if no grid gives a solution."""
+    dof = path.rows()
+    v_max = _limits(velocity_limits, dof, "velocity_limits")
+    a_max = _limits(acceleration_limits, dof, "acceleration_limits")
+    if path.cols() != 1:
+        raise ValueError(f"path must be a column trajectory, got {path.rows()}x{path.cols()}")
+    if not (np.isfinite(min_duration) and min_duration >= 0):
+        raise ValueError(f"min_duration must be >= 0, got {min_duration}")
+    if not 0 < margin <= 1:
+        raise ValueError(f"margin must be in (0, 1], got {margin}")
+    pieces = [p for p in _pieces(path) if _moves(p)]
+    if not pieces:
+        duration = max(min_duration, HOLD_DURATION)
+        q = path.value(path.start_time())
+        return Retimed(PiecewisePolynomial.ZeroOrderHold([0.0, duration], np.hstack([q, q])),
+                       duration, "none", 0.0)
+    grids = ["default", *(f"uniform-{n}" for n in uniform_grids)]
+    for grid in grids:
+        scalings = _solve(pieces, grid, margin * v_max, margin * a_max)
+        if scalings is not None:
+            break
+        logger.info("Toppra found no solution on the %s grid", grid)
+    else:
+        raise RetimingError(f"Toppra found no time parameterization of the path "
+                            f"(s in [{path.start_time():g}, {path.end_time():g}]) on any grid: "
+                            f"{', '.join(grids)}")
+    excess = max(_limit_excess(p, s, v_max, a_max) for p, s in zip(pieces, scalings, strict=True))
+    time_scaling = _concatenate(scalings)
+    if excess > 1.0:
+        logger.info("Toppra's %s-grid solution exceeds the limits by a factor %.4f between "
+                    "grid points; slowing it down", grid, excess)
+        time_scaling.ScaleTime(excess)
+    optimal = time_scaling.end_time()
+    if optimal < min_duration:
+        time_scaling.ScaleTime(min_duration / optimal)
+    trajectory = PathParameterizedTrajectory(path, time_scaling)
+    return Retimed(trajectory, time_scaling.end_time(), grid, optimal)
+
+
+def _limits(value, dof: int, name: str) -> np.ndarray:
+    limits = np.asarray(value, dtype=float)
+    if limits.size not in (1, dof):
+        raise ValueError(f"{name} must be a scalar or have {dof} entries, got {value}")
+    limits = np.broadcast_to(limits.ravel(), (dof,)).copy()
+    if not np.all(np.isfinite(limits) & (limits > 0)):
+        raise ValueError(f"{name} must be positive and finite, got {value}")
+    return limits
+
+
+def _pieces(path: Trajectory) -> list[Trajectory]:
+    """`path` split at the breaks where its tangent jumps (corners), where it must stop."""
+    if not isinstance(path, PiecewisePolynomial):
+        return [path]
+    pieces, first = [], 0
+    for i in _jumps(path, 1):
+        pieces.append(path.slice(first, i - first))
+        first = i
+    pieces.append(path.slice(first, path.get_number_of_segments() - first))
+    return pieces
+
+
+def _jumps(path: PiecewisePolynomial, order: int) -> list[int]:
+    """The indices of the interior breaks where the path's `order`-th derivative jumps."""
+    derivative = path.derivative(order)
+    breaks = path.get_segment_times()
+    jumps = []
+    for i in range(1, path.get_number_of_segments()):
+        left = derivative.slice(i - 1, 1).value(breaks[i]).ravel()
+        right = derivative.value(breaks[i]).ravel()
+        scale = max(np.linalg.norm(left), np.linalg.norm(right))
+        if np.linalg.norm(left - right) > _JUMP_TOLERANCE * scale:
+            jumps.append(i)
+    return jumps
+
+
+def _moves(piece: Trajectory) -> bool:
+    s = np.linspace(piece.start_time(), piece.end_time(), 11)
+    q = np.column_stack([piece.value(si) for si in s])
+    return bool(np.max(np.abs(q - q[:, :1])) > _STILL_TOLERANCE)
+
+
+@cache
+def _joint_chain(dof: int) -> MultibodyPlant:
+    """A plant of `dof` revolute joints: Toppra wants one, though with only joint velocity and
+    acceleration limits it reads nothing from it."""
+    plant = MultibodyPlant(0.0)
+    parent = plant.world_body()
+    for i in range(dof):
+        body = plant.AddRigidBody(f"link{i}", SpatialInertia(1.0, np.zeros(3),
+                                                             UnitInertia(1.0, 1.0, 1.0)))
+        plant.AddJoint(RevoluteJoint(f"joint{i}", parent.body_frame(), body.body_frame(),
+                                     [0.0, 0.0, 1.0]))
+        parent = body
+    plant.Finalize()
+    return plant
+
+
+def _gridpoints(piece: Trajectory, grid: str) -> np.ndarray:
+    """The named grid over the piece, plus both sides of each break where d²q/ds² jumps (a C1
+    path's waypoints): Toppra evaluates the path at grid points only, and without them misses
+    up to 60 % more acceleration there."""
+    if grid == "default":
+        gridpoints = Toppra.CalcGridPoints(piece, CalcGridPointsOptions())
+    else:
+        gridpoints = np.linspace(piece.start_time(), piece.end_time(),
+                                 int(grid.removeprefix("uniform-")))
+    if isinstance(piece, PiecewisePolynomial) and piece.get_number_of_segments() > 1:
+        kinks = np.asarray(piece.get_segment_times())[_jumps(piece, 2)]
+        before = kinks - _KINK_OFFSET * (piece.end_time() - piece.start_time())
+        gridpoints = np.unique(np.concatenate([np.ravel(gridpoints), kinks, before]))
+    return gridpoints
+
+
+def _solve(pieces: list[Trajectory], grid: str, v_max: np.ndarray,
+           a_max: np.ndarray) -> list[PiecewisePolynomial] | None:
+    """s(t) for each piece, from rest to rest, on the named grid; None if Toppra fails on any
+    piece."""
+    plant = _joint_chain(len(v_max))
+    scalings = []
+    for piece in pieces:
+        toppra = Toppra(piece, plant, _gridpoints(piece, grid))
+        toppra.AddJointVelocityLimit(-v_max, v_max)
+        toppra.AddJointAccelerationLimit(-a_max, a_max)
+        s = toppra.SolvePathParameterization()
+        if s is None:
+            return None
+        scalings.append(s)
+    return scalings
+
+
+def _concatenate(scalings: list[PiecewisePolynomial]) -> PiecewisePolynomial:
+    """The pieces' s(t) one after the other, from t = 0 (breaks joined exactly: shifting and
+    `ConcatenateInTime` can miss by an ulp, which it refuses)."""
+    breaks, polynomials = [0.0], []
+    for s in scalings:
+        b = np.asarray(s.get_segment_times())
+        breaks.extend(breaks[-1] + (b[1:] - b[0]))
+        polynomials.extend(s.getPolynomialMatrix(i) for i in range(s.get_number_of_segments()))
+    return PiecewisePolynomial(polynomials, breaks)
+
+
+def _limit_excess(path: Trajectory, time_scaling: PiecewisePolynomial, v_max: np.ndarray,
+                  a_max: np.ndarray) -> float:
+    """By how much q(s(t)) exceeds the limits at its worst, as the factor to slow it by
+    (<= 1 when within them), from samples at and between the breaks of s(t) and on both sides
+    of the path's own breaks (where d²q/ds² of a C1 path jumps)."""
+    breaks = np.asarray(time_scaling.get_segment_times())
+    fractions = np.array([0.0, 1 / 3, 2 / 3, 1 - 1e-9])
+    t = (breaks[:-1, None] + np.diff(breaks)[:, None] * fractions).ravel()
+    s = np.clip(time_scaling.vector_values(t)[0], path.start_time(), path.end_time())
+    if isinstance(path, PiecewisePolynomial) and path.get_number_of_segments() > 1:
+        s_breaks = np.asarray(path.get_segment_times()[1:-1])
+        eps = 1e-9 * (path.end_time() - path.start_time())
+        t = np.concatenate([t, np.repeat(np.interp(s_breaks, s, t), 2)])
+        s = np.concatenate([s, np.column_stack([s_breaks - eps, s_breaks + eps]).ravel()])
+    s_dot = time_scaling.derivative(1).vector_values(t)[0]
+    s_ddot = time_scaling.derivative(2).vector_values(t)[0]
+    dq = path.MakeDerivative(1).vector_values(s)
+    ddq = path.MakeDerivative(2).vector_values(s)
+    v = np.abs(dq * s_dot) / v_max[:, None]
+    a = np.abs(ddq * s_dot**2 + dq * s_ddot) / a_max[:, None]
+    return float(max(v.max(), np.sqrt(a.max())))
+
+
+class ToppraRetimer(LeafSystem):
+    """Retimes each planned `JointPath` into a `TimedTrajectory` (joint positions, rad, from the
+    path's start time) under joint velocity and acceleration limits (default: the FR3's).
+
+    .. pydrake_system::
+
+        name: ToppraRetimer
+        input_ports:
+        - path
+        output_ports:
+        - trajectory
+
+    The output carries the path's step, start time, hand opening and force. A path with its
+    `failure` set, or one Toppra cannot retime, comes out with `failure` set and no trajectory.
+    Drake's cache computes each retiming once per input value.
+    """
+
+    def __init__(self, velocity_limits=None, acceleration_limits=ACCELERATION_LIMIT, *,
+                 margin: float = MARGIN):
+        super().__init__()
+        if velocity_limits is None:
+            plant, fr3, _ = make_control_plant()
+            velocity_limits = joint_limits(plant, fr3)["velocity"]
+        self._v_max = _limits(velocity_limits, 7, "velocity_limits")
+        self._a_max = _limits(acceleration_limits, 7, "acceleration_limits")
+        self._margin = margin
+        self._path_port = self.DeclareAbstractInputPort("path", AbstractValue.Make(JointPath()))
+        # Computed from the input alone, so that Drake's cache retimes once per path.
+        self.DeclareAbstractOutputPort(
+            "trajectory", lambda: AbstractValue.Make(TimedTrajectory()), self._calc,
+            {self.input_port_ticket(self._path_port.get_index())})
+
+    def _calc(self, context, output) -> None:
+        output.set_value(retime_joint_path(self._path_port.Eval(context),
+                                           velocity_limits=self._v_max,
+                                           acceleration_limits=self._a_max,
+                                           margin=self._margin))
+
+
+def retime_joint_path(path: JointPath, *, velocity_limits, acceleration_limits,
+                      margin: float = MARGIN) -> TimedTrajectory:
+    """`ToppraRetimer`'s algorithm: the JointPath's waypoints retimed, as a TimedTrajectory."""
+    message = dict(step=path.step, start_time=path.start_time, opening=path.opening,
+                   force=path.force)
+    if path.failure is not None:
+        return TimedTrajectory(**message, failure=path.failure)
+    try:
+        retimed = retime(path_through(path.waypoints), velocity_limits=velocity_limits,
+                         acceleration_limits=acceleration_limits,
+                         min_duration=path.min_duration, margin=margin)
+    except RetimingError as e:
+        logger.warning("step %d: %s", path.step, e)
+        return TimedTrajectory(**message, failure=f"retiming: {e}")
+    logger.debug("step %d: retimed in %.3f s (optimal %.3f s, %s grid)", path.step,
+                 retimed.duration, retimed.optimal_duration, retimed.grid)
+    return TimedTrajectory(**message, trajectory=retimed.trajectory)

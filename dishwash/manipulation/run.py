@@ -1,0 +1,199 @@
+"""Executing a policy in a scene: the execution Diagram and `run`.
+
+    station cameras -> SensorNoise -> ScenePerception --scene--> PolicyExecutor
+    PolicyExecutor --request--> PoseProposer -> IkSolver -> RrtConnectPlanner -> ToppraRetimer
+    ToppraRetimer --trajectory--> FrankaPdCommand (1 kHz) -> station fr3.position/velocity, hand
+                              \\-> PolicyExecutor (when the step ends)
+
+The station is the sim station here; everything from the noise model on connects only to
+the station's exported ports, so a hardware station would take its place. Only the task
+monitor (the scorer) reads `world_state`.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import VectorLogSink
+
+from dishwash.config import Scenario
+from dishwash.learning.policy import PolicyError, load_policy
+from dishwash.manipulation.command import FrankaPdCommand, limit_violations
+from dishwash.manipulation.execution import PolicyExecutor, matrix
+from dishwash.manipulation.motion import IkSolver, RrtConnectPlanner
+from dishwash.manipulation.perception import ScenePerception, model_cloud
+from dishwash.manipulation.proposals import PoseProposer
+from dishwash.manipulation.retiming import ToppraRetimer
+from dishwash.recording.format import CameraInfo
+from dishwash.recording.noise import SensorNoise, calibrated, get_profile
+from dishwash.vision.segmentation import make_segmenter
+from dishwash.world.station import make_sim_station
+from dishwash.world.tasks import COLUMNS, TaskMonitor, task_for
+
+logger = logging.getLogger(__name__)
+
+TIME_LIMIT = 240.0  # s of simulated time
+CHECK_PERIOD = 0.5  # s between checks whether the executor is done
+
+
+@dataclass
+class RunResult:
+    success: dict
+    failure: dict | None
+    limit_violations: int
+    violations: dict
+    kitchen_collisions: list
+    seconds: dict
+    sim_time: float
+    log: list = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        return {"success": self.success, "failure": self.failure,
+                "limit_violations": self.limit_violations, "violations": self.violations,
+                "kitchen_collisions": self.kitchen_collisions,
+                "seconds": {k: round(v, 2) for k, v in self.seconds.items()},
+                "sim_time": round(self.sim_time, 3), "log": self.log}
+
+
+def camera_infos(station, noise: str, seed: int) -> list[CameraInfo]:
+    """What the robot's calibration says of the station's cameras (a little off, as
+    calibration is, under the `realistic` profile)."""
+    rng = np.random.default_rng([seed, 7])
+    return [calibrated(CameraInfo(c.name, c.width, c.height, c.K, c.X_WC, c.depth_unit), rng,
+                       get_profile(noise)) for c in station.camera_calibration()]
+
+
+def prompts_for(policy: dict, overrides: dict | None = None) -> dict[str, str]:
+    prompts = {o: v["prompt"] for o, v in policy["objects"].items()}
+    for name, text in (overrides or {}).items():
+        if name not in prompts:
+            raise PolicyError(f"--prompt {name}: the policy has no object {name!r}; "
+                              f"objects: {', '.join(prompts)}")
+        prompts[name] = text
+    return prompts
+
+
+def execution_diagram(policy: dict, root: Path, scenario: Scenario, *, segmenter: str = "color",
+                      prompts: dict | None = None, seed: int = 0, work_dir: Path | None = None,
+                      meshcat=None):
+    """The station with the execution systems around it, and those systems by name."""
+    builder = DiagramBuilder()
+    station = builder.AddNamedSystem("station", make_sim_station(scenario=scenario))
+    kitchen = station.kitchen
+    cams = camera_infos(station, scenario.noise, seed)
+    noise = builder.AddNamedSystem("sensor_noise", SensorNoise(
+        station.camera_names, scenario.noise, seed))
+    prompts = prompts_for(policy, prompts)
+    models = {o: model_cloud(root / v["model"]["visual"], seed=seed)
+              for o, v in policy["objects"].items()}
+    priors = {}
+    for prim in policy["primitives"]:
+        priors.setdefault(prim["object"], matrix(prim["parameters"]["X_WO_start"]))
+    perception = builder.AddNamedSystem("perception", ScenePerception(
+        cams, make_segmenter(segmenter), prompts, models, kitchen.X_WRobotBase,
+        priors=priors))
+    executor = builder.AddNamedSystem("executor", PolicyExecutor(
+        policy, root, q_home=scenario.q0, work_dir=work_dir))
+    proposer = builder.AddNamedSystem("proposer", PoseProposer())
+    ik = builder.AddNamedSystem("ik", IkSolver(kitchen.X_WRobotBase, seed))
+    rrt = builder.AddNamedSystem("rrt", RrtConnectPlanner(ik.models, seed))
+    retimer = builder.AddNamedSystem("retimer", ToppraRetimer())
+    command = builder.AddNamedSystem("command", FrankaPdCommand(np.asarray(scenario.q0)))
+    monitor = builder.AddNamedSystem("tasks", TaskMonitor(task_for(station)))
+    for c in station.camera_names:
+        for k in ("rgb_image", "depth_image"):
+            builder.Connect(station.GetOutputPort(f"{c}.{k}"), noise.GetInputPort(f"{c}.{k}"))
+            builder.Connect(noise.GetOutputPort(f"{c}.{k}"),
+                            perception.GetInputPort(f"{c}.{k}"))
+    for port in ("fr3.position_measured", "hand.state_measured"):
+        builder.Connect(station.GetOutputPort(port), perception.GetInputPort(port))
+        builder.Connect(station.GetOutputPort(port), executor.GetInputPort(port))
+    builder.Connect(perception.GetOutputPort("scene"), executor.GetInputPort("scene"))
+    builder.Connect(executor.GetOutputPort("request"), proposer.GetInputPort("request"))
+    builder.Connect(executor.GetOutputPort("request"), ik.GetInputPort("request"))
+    builder.Connect(proposer.GetOutputPort("proposals"), ik.GetInputPort("proposals"))
+    builder.Connect(executor.GetOutputPort("request"), rrt.GetInputPort("request"))
+    builder.Connect(ik.GetOutputPort("plan"), rrt.GetInputPort("plan"))
+    builder.Connect(ik.GetOutputPort("plan"), executor.GetInputPort("plan"))
+    builder.Connect(rrt.GetOutputPort("path"), retimer.GetInputPort("path"))
+    builder.Connect(retimer.GetOutputPort("trajectory"), command.GetInputPort("trajectory"))
+    builder.Connect(retimer.GetOutputPort("trajectory"), executor.GetInputPort("trajectory"))
+    for port in ("fr3.position", "fr3.velocity", "hand.position", "hand.force_limit"):
+        builder.Connect(command.GetOutputPort(port), station.GetInputPort(port))
+    builder.Connect(station.GetOutputPort("world_state"), monitor.GetInputPort("world_state"))
+    log = builder.AddNamedSystem("command_log", VectorLogSink(7, publish_period=0.001))
+    builder.Connect(command.GetOutputPort("fr3.position"), log.get_input_port())
+    if meshcat is not None:
+        from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams
+        MeshcatVisualizer.AddToBuilder(builder, station.GetOutputPort("query_object")
+                                       if station.HasOutputPort("query_object")
+                                       else station.scene_graph().get_query_output_port(),
+                                       meshcat, MeshcatVisualizerParams(publish_period=0.04))
+    diagram = builder.Build()
+    diagram.set_name("execution")
+    return diagram, {"station": station, "perception": perception, "executor": executor,
+                     "proposer": proposer, "ik": ik, "rrt": rrt, "retimer": retimer,
+                     "command": command, "tasks": monitor, "command_log": log}
+
+
+def run(*, policy, scenario: Scenario, segmenter: str = "color", prompts: dict | None = None,
+        seed: int = 0, html: Path | None = None, time_limit: float = TIME_LIMIT,
+        progress=None) -> RunResult:
+    """Executes the policy (a directory or its policy.json) in `scenario`. A policy that
+    fails validation raises PolicyError; everything that goes wrong while running ends in
+    the result's `failure`."""
+    t0 = time.perf_counter()
+    policy_dict, root = load_policy(policy)
+    meshcat = None
+    if html is not None:
+        from pydrake.geometry import Meshcat
+        meshcat = Meshcat()
+    with tempfile.TemporaryDirectory(prefix="dishwash-run-") as work:
+        diagram, systems = execution_diagram(policy_dict, root, scenario, segmenter=segmenter,
+                                             prompts=prompts, seed=seed, work_dir=Path(work),
+                                             meshcat=meshcat)
+        seconds = {"build": time.perf_counter() - t0}
+        context = diagram.CreateDefaultContext()
+        simulator = Simulator(diagram, context)
+        simulator.set_target_realtime_rate(0.0)
+        executor = systems["executor"]
+        ex_context = executor.GetMyContextFromRoot(context)
+        if meshcat is not None:
+            meshcat.StartRecording()
+        t_sim = time.perf_counter()
+        status = executor.GetOutputPort("status").Eval(ex_context)
+        t = 0.0
+        while t < time_limit:
+            t = min(t + CHECK_PERIOD, time_limit)
+            simulator.AdvanceTo(t)
+            status = executor.GetOutputPort("status").Eval(ex_context)
+            if progress:
+                progress(t, status)
+            if status.phase in ("done", "failed"):
+                simulator.AdvanceTo(t + 2.0)  # let things come to rest for the checks
+                break
+        seconds["simulation"] = time.perf_counter() - t_sim
+        if meshcat is not None:
+            meshcat.StopRecording()
+            meshcat.PublishRecording()
+            Path(html).write_text(meshcat.StaticHtml())
+        tasks = systems["tasks"]
+        success = tasks.GetOutputPort("success").Eval(tasks.GetMyContextFromRoot(context))
+        collisions = tasks.kitchen_collisions(tasks.GetMyContextFromRoot(context))
+        samples = systems["command_log"].FindLog(context).data().T
+    failure = status.failure.to_json() if status.failure else None
+    if failure is None and status.phase != "done":
+        failure = {"kind": "other", "step": status.request.label,
+                   "message": f"not done after {time_limit:.0f} s of simulated time"}
+    violations = limit_violations(samples) if len(samples) > 3 else {"total": 0}
+    seconds["total"] = time.perf_counter() - t0
+    return RunResult({c: bool(success[c]) for c in COLUMNS}, failure, violations["total"],
+                     violations, collisions, seconds, float(context.get_time()),
+                     [list(e) for e in status.log])

@@ -1,0 +1,189 @@
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import LogVectorOutput
+
+from dishwash.manipulation.command import (
+    PERIOD,
+    FrankaPdCommand,
+    fr3_rate_limits,
+    jerk_limited_step,
+    limit_violations,
+)
+from dishwash.manipulation.messages import TimedTrajectory
+from dishwash.manipulation.retiming import JointPath, ToppraRetimer, path_through, retime
+from dishwash.world.fr3 import ACCELERATION_LIMIT, JERK_LIMIT, Q_READY
+
+LIMITS = fr3_rate_limits()
+
+
+def waypoints(seed: int, n: int = 4) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return LIMITS.lower + (LIMITS.upper - LIMITS.lower) * (0.05 + 0.9 * rng.random((n, 7)))
+
+
+def test_fr3_rate_limits():
+    np.testing.assert_allclose(LIMITS.velocity, [2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26])
+    np.testing.assert_allclose(LIMITS.acceleration, ACCELERATION_LIMIT)
+    np.testing.assert_allclose(LIMITS.jerk, JERK_LIMIT)
+    np.testing.assert_allclose(LIMITS.lower[3], -3.0421)
+    np.testing.assert_allclose(LIMITS.upper[5], 4.5169)
+
+
+def test_limit_violations_counts_each_kind():
+    n = 50
+    t = np.arange(n)[:, None] * PERIOD
+    q0 = np.tile(Q_READY, (n, 1))
+    joint = np.eye(7)[0]
+    at_rest = limit_violations(q0)
+    assert at_rest == dict(position=0, velocity=0, acceleration=0, jerk=0, total=0)
+    # Outside the joint limits at every sample (joint 4's upper limit is -0.1518).
+    outside = q0 + np.eye(7)[3] * (0.2 - Q_READY[3])
+    assert limit_violations(outside) == dict(position=n, velocity=0, acceleration=0, jerk=0,
+                                             total=n)
+    # Constant velocity 10 % over the limit: every difference but the first (not from rest).
+    fast = q0 + joint * 1.1 * LIMITS.velocity[0] * t
+    assert limit_violations(fast, from_rest=False) == dict(
+        position=0, velocity=n - 1, acceleration=0, jerk=0, total=n - 1)
+    # From rest, the same stream jumps in velocity at its second sample: the acceleration
+    # breaks there, the jerk there and once more as the acceleration falls back to zero.
+    assert limit_violations(fast) == dict(position=0, velocity=n - 1, acceleration=1, jerk=2,
+                                          total=n - 1)
+    # Constant acceleration 12 rad/s² (velocity stays under 0.6 rad/s).
+    accelerating = q0 + joint * 6.0 * t**2
+    assert limit_violations(accelerating, from_rest=False) == dict(
+        position=0, velocity=0, acceleration=n - 2, jerk=0, total=n - 2)
+    # One acceleration step of 6 rad/s² within a tick: a jerk of 6000 rad/s³, once.
+    acceleration = np.where(np.arange(n) >= 10, 6.0, 0.0)[:, None]
+    stepping = q0 + joint * np.cumsum(np.cumsum(acceleration, axis=0) * PERIOD, axis=0) * PERIOD
+    assert limit_violations(stepping) == dict(position=0, velocity=0, acceleration=0, jerk=1,
+                                              total=1)
+    # A constant jerk right at the limit passes; 0.1 % over it breaks at every third difference.
+    for scale, expected in ((1.0, 0), (1.001, n - 3)):
+        jerky = q0 + joint * scale * JERK_LIMIT * t**3 / 6
+        assert limit_violations(jerky[:n], from_rest=False)["jerk"] == expected
+    with pytest.raises(ValueError, match="N x 7"):
+        limit_violations(np.zeros((5, 6)))
+
+
+def run_steps(q0, target, steps: int) -> np.ndarray:
+    state = np.stack([q0, np.zeros(7), np.zeros(7)])
+    desired = np.stack([target] * 3)
+    q = [q0]
+    for _ in range(steps):
+        state = jerk_limited_step(state, desired, LIMITS)
+        q.append(state[0])
+    return np.array(q)
+
+
+@pytest.mark.parametrize("step", [1e-3, 0.05, 0.5, 2.0])
+def test_jerk_limited_step_reaches_a_target_within_the_limits_without_overshoot(step):
+    q0 = Q_READY.copy()
+    target = np.clip(q0 + step * np.array([1, -1, 1, 1, -1, 1, -1]), LIMITS.lower, LIMITS.upper)
+    q = run_steps(q0, target, 2500)
+    assert limit_violations(q)["total"] == 0
+    np.testing.assert_allclose(q[-1], target, atol=1e-9)
+    progress = (q - q0) / np.where(target != q0, target - q0, 1.0)
+    assert progress.max() <= 1.0 + 1e-6  # no overshoot
+
+
+def test_jerk_limited_step_keeps_a_target_beyond_the_limits_out():
+    q0 = np.array([2.6, 0.0, 0.0, -0.3, 0.0, 1.0, 0.0])
+    target = q0 + np.array([1.0, 0, 0, 1.0, 0, 0, 0])  # past joint 1's and joint 4's limits
+    q = run_steps(q0, target, 1500)
+    assert limit_violations(q)["total"] == 0
+    np.testing.assert_allclose(q[-1], np.clip(target, LIMITS.lower, LIMITS.upper), atol=1e-9)
+
+
+def command_diagram(q0):
+    """ToppraRetimer -> FrankaPdCommand, with fr3.position logged at 1 kHz."""
+    builder = DiagramBuilder()
+    retimer = builder.AddSystem(ToppraRetimer())
+    retimer.set_name("retimer")
+    command = builder.AddSystem(FrankaPdCommand(q0))
+    command.set_name("command")
+    builder.Connect(retimer.GetOutputPort("trajectory"), command.GetInputPort("trajectory"))
+    log = LogVectorOutput(command.GetOutputPort("fr3.position"), builder, PERIOD)
+    builder.ExportInput(retimer.GetInputPort("path"), "path")
+    diagram = builder.Build()
+    return diagram, retimer, command, log
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_command_stream_tracks_a_toppra_trajectory_within_all_limits(seed, record_property):
+    path = waypoints(seed)
+    diagram, retimer, command, log = command_diagram(path[0])
+    context = diagram.CreateDefaultContext()
+    start = 0.2
+    diagram.GetInputPort("path").FixValue(context, JointPath(step=1, start_time=start,
+                                                             waypoints=path, opening=0.02))
+    message = retimer.GetOutputPort("trajectory").Eval(retimer.GetMyContextFromRoot(context))
+    Simulator(diagram, context).AdvanceTo(start + message.duration + 0.5)
+    samples = log.FindLog(context)
+    t, q = samples.sample_times(), samples.data().T
+    np.testing.assert_allclose(np.diff(t), PERIOD, rtol=1e-9)  # one sample per tick
+    assert t[-1] > start + message.duration + 0.5 - PERIOD
+    assert limit_violations(q) == dict(position=0, velocity=0, acceleration=0, jerk=0, total=0)
+    desired = np.array([message.q(ti) for ti in t])
+    error = np.max(np.abs(q - desired))
+    record_property("max_tracking_error_rad", error)
+    assert error < 2e-3
+    np.testing.assert_allclose(q[-1], path[-1], atol=1e-3)
+    # Without the limiter: Toppra's bang-bang accelerations sampled at 1 kHz break the jerk limit.
+    assert limit_violations(desired)["jerk"] > 0
+    command_context = command.GetMyContextFromRoot(context)
+    assert command.GetOutputPort("hand.position").Eval(command_context)[0] == 0.02
+    np.testing.assert_allclose(command.GetOutputPort("fr3.velocity").Eval(command_context), 0.0,
+                               atol=1e-6)
+
+
+def test_failure_mid_motion_brakes_and_holds_the_position_and_hand_command():
+    path = waypoints(3)
+    retimed = retime(path_through(path), velocity_limits=LIMITS.velocity,
+                     acceleration_limits=LIMITS.acceleration)
+    command = FrankaPdCommand(path[0])
+    builder = DiagramBuilder()
+    builder.AddSystem(command)
+    log = LogVectorOutput(command.GetOutputPort("fr3.position"), builder, PERIOD)
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    command_context = command.GetMyContextFromRoot(context)
+    port = command.GetInputPort("trajectory")
+    moving = TimedTrajectory(step=1, trajectory=retimed.trajectory, opening=0.03, force=15.0)
+    port.FixValue(command_context, moving)
+    simulator = Simulator(diagram, context)
+    stop = 0.5 * retimed.duration  # mid-motion, at speed
+    simulator.AdvanceTo(stop)
+    port.FixValue(command_context, TimedTrajectory(step=2, failure="no plan"))
+    simulator.AdvanceTo(stop + 1.0)
+    t, q = log.FindLog(context).sample_times(), log.FindLog(context).data().T
+    assert limit_violations(q)["total"] == 0
+    # It stops a little past where it was, without turning back, and stays there.
+    after = q[t >= stop]
+    assert np.linalg.norm(after[1] - after[0]) / PERIOD > 0.5  # it was moving
+    travel = np.linalg.norm(after - after[0], axis=1)
+    assert travel[-1] < 1.0 and np.all(np.diff(travel) >= -1e-9)
+    np.testing.assert_allclose(after[-200:], np.tile(after[-1], (200, 1)), atol=1e-12)
+    assert command.GetOutputPort("hand.position").Eval(command_context)[0] == 0.03
+    assert command.GetOutputPort("hand.force_limit").Eval(command_context)[0] == 15.0
+
+
+def test_franka_pd_command_ports_initial_state_and_no_feedthrough():
+    command = FrankaPdCommand()
+    context = command.CreateDefaultContext()
+    command.GetInputPort("trajectory").FixValue(context, TimedTrajectory())
+    np.testing.assert_allclose(command.GetOutputPort("fr3.position").Eval(context), Q_READY)
+    q = Q_READY + 0.1
+    command.set_initial(context, q)
+    np.testing.assert_allclose(command.GetOutputPort("fr3.position").Eval(context), q)
+    np.testing.assert_allclose(command.GetOutputPort("fr3.velocity").Eval(context), 0.0)
+    np.testing.assert_allclose(command.GetOutputPort("hand.position").Eval(context), [0.08])
+    np.testing.assert_allclose(command.GetOutputPort("hand.force_limit").Eval(context), [40.0])
+    names = [command.get_output_port(i).get_name() for i in range(command.num_output_ports())]
+    assert names == ["fr3.position", "fr3.velocity", "hand.position", "hand.force_limit"]
+    assert not any(command.HasDirectFeedthrough(0, i) for i in range(len(names)))
+    assert context.num_discrete_state_groups() == 2
+    assert context.get_discrete_state(0).size() == 21
+    with pytest.raises(ValueError, match="q0"):
+        FrankaPdCommand(np.zeros(6))

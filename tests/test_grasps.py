@@ -1,0 +1,260 @@
+"""Two-finger grasps on reconstructed meshes (trimesh primitives stand in for them): every
+grasp is antipodal, near the demonstrated contact, reachable along its approach without the
+open fingers touching the mesh, and ranked from above first; too wide an object gets none."""
+
+import numpy as np
+import open3d as o3d
+import pytest
+import trimesh
+from pydrake.math import RigidTransform, RotationMatrix
+
+from dishwash.manipulation.grasps import (
+    ANTIPODAL,
+    APPROACH,
+    MAX_WIDTH,
+    Grasp,
+    MeshQuery,
+    antipodal_pair,
+    diverse,
+    grasps_at,
+    pre_grasp,
+)
+from dishwash.world.fr3 import HAND_MAX_OPENING
+
+WALL = 0.005  # m: the cup's wall
+
+
+def _lever() -> trimesh.Trimesh:
+    """A lever handle, 18 x 18 x 90 mm, its frame at the bottom centre."""
+    mesh = trimesh.creation.box((0.018, 0.018, 0.09))
+    mesh.apply_translation([0.0, 0.0, 0.045])
+    return mesh
+
+
+def _cup() -> trimesh.Trimesh:
+    """An open cup, 10 cm across and 6 cm high, with a 5 mm wall and base (watertight)."""
+    r, h = 0.05, 0.06
+    profile = [(0, 0), (r, 0), (r, h), (r - WALL, h), (r - WALL, WALL), (0, WALL)]
+    return trimesh.creation.revolve(np.array(profile, float), sections=32)
+
+
+def _wide_box() -> trimesh.Trimesh:
+    mesh = trimesh.creation.box((0.12, 0.12, 0.12))
+    mesh.apply_translation([0.0, 0.0, 0.06])
+    return mesh
+
+
+# name -> (mesh, the demonstrated contact location in O)
+OBJECTS = {
+    "lever": (_lever, (0.009, 0.0, 0.07)),
+    "cup": (_cup, (0.05 - WALL / 2, 0.0, 0.06)),
+}
+X_WO_UPRIGHT = RigidTransform(RotationMatrix.MakeZRotation(0.7), [0.45, -0.2, 0.93])
+
+
+class _Scene:
+    """An independent Open3D scene of a test mesh: all crossings of a line, occupancy."""
+
+    def __init__(self, mesh: trimesh.Trimesh):
+        self.mesh = mesh
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                                  o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+
+    def crossings(self, origin, direction, length):
+        """[(s, unit normal)] of every crossing of origin + s * direction, 0 <= s <= length."""
+        rays = np.hstack([origin, direction])[None].astype(np.float32)
+        ans = self._scene.list_intersections(o3d.core.Tensor(rays))
+        s = ans["t_hit"].numpy().astype(float)
+        ids = ans["primitive_ids"].numpy()
+        keep = (s >= 0) & (s <= length)
+        order = np.argsort(s[keep])
+        return list(zip(s[keep][order], self.mesh.face_normals[ids[keep][order]],
+                        strict=True))
+
+    def inside(self, points):
+        return self._scene.compute_occupancy(
+            o3d.core.Tensor(np.asarray(points, np.float32))).numpy() > 0
+
+
+def _world_approach(X_WO: RigidTransform, g: Grasp) -> np.ndarray:
+    return X_WO.rotation().multiply(g.X_OG.rotation()).col(2)
+
+
+@pytest.fixture(scope="module", params=sorted(OBJECTS))
+def grasped(request):
+    make, contact = OBJECTS[request.param]
+    mesh = make()
+    return mesh, np.asarray(contact), grasps_at(mesh, contact, X_WO_UPRIGHT)
+
+
+def test_there_are_grasps(grasped):
+    _, _, grasps = grasped
+    assert len(grasps) >= 3
+
+
+def test_tcp_frames_are_rotations(grasped):
+    for g in grasped[2]:
+        R = g.X_OG.rotation().matrix()
+        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-6)
+        assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_grasps_are_antipodal(grasped):
+    """The line along the tcp's y axis through the tcp, as wide as the open hand, enters
+    and leaves the surface `width` apart, centred on the tcp, square to the fingers."""
+    mesh, _, grasps = grasped
+    scene = _Scene(mesh)
+    for g in grasps:
+        y, p = g.X_OG.rotation().col(1), g.X_OG.translation()
+        assert 1e-3 < g.width <= HAND_MAX_OPENING
+        assert g.width <= MAX_WIDTH + 1e-6
+        half = g.opening / 2
+        hits = scene.crossings(p - half * y, y, 2 * half)
+        assert len(hits) >= 2, g
+        (s0, n0), (s1, n1) = hits[0], hits[-1]
+        assert s1 - s0 == pytest.approx(g.width, abs=1e-3)
+        assert 0.5 * (s0 + s1) == pytest.approx(half, abs=1e-3)  # the tcp is between pads
+        assert abs(n0 @ y) >= ANTIPODAL - 1e-6 and abs(n1 @ y) >= ANTIPODAL - 1e-6
+
+
+def test_grasps_are_near_the_contact(grasped):
+    _, contact, grasps = grasped
+    for g in grasps:
+        assert np.linalg.norm(g.X_OG.translation() - contact) < 0.035
+
+
+def _pad_points(opening: float) -> np.ndarray:
+    """The inner faces of the two open fingers' pads, in the tcp frame (a denser sampling
+    than the library's own)."""
+    x, z = np.meshgrid(np.linspace(-0.008, 0.008, 5), np.linspace(-0.04, 0.01, 11))
+    return np.vstack([np.column_stack([x.ravel(), np.full(x.size, side * (opening / 2 + 1e-3)),
+                                       z.ravel()]) for side in (-1, 1)])
+
+
+def test_open_fingers_slide_in_without_touching(grasped):
+    mesh, _, grasps = grasped
+    query, scene = MeshQuery(mesh), _Scene(mesh)
+    X_OW = X_WO_UPRIGHT.inverse()
+    for g in grasps:
+        X_WG = X_WO_UPRIGHT.multiply(g.X_OG)
+        X_WP = pre_grasp(X_WG)
+        pads = _pad_points(g.opening)
+        for s in np.linspace(0.0, 1.0, 13):  # from the pre-grasp to the grasp
+            p_WT = (1 - s) * X_WP.translation() + s * X_WG.translation()
+            X_OT = X_OW.multiply(RigidTransform(X_WG.rotation(), p_WT))
+            p_O = X_OT.multiply(pads.T).T
+            assert query.distance(p_O).min() > 5e-4, (g, s)
+            assert not scene.inside(p_O).any(), (g, s)
+
+
+def test_first_grasp_approaches_from_above(grasped):
+    _, _, grasps = grasped
+    assert _world_approach(X_WO_UPRIGHT, grasps[0])[2] < -0.95
+    assert grasps[0].score == max(g.score for g in grasps)
+
+
+def test_first_grasp_from_above_on_a_lying_lever():
+    X_WO = RigidTransform(RotationMatrix.MakeXRotation(np.pi / 2), [0.4, 0.0, 0.92])
+    grasps = grasps_at(_lever(), OBJECTS["lever"][1], X_WO)
+    assert grasps
+    assert _world_approach(X_WO, grasps[0])[2] < -0.95
+
+
+def test_too_wide_box_gets_no_grasp():
+    assert grasps_at(_wide_box(), (0.06, 0.0, 0.06), RigidTransform()) == []
+
+
+def test_a_cylinder_as_wide_as_the_hand_closes_on_is_grasped():
+    """5 cm across is within MAX_WIDTH (6.5 cm): the hand closes on the diameter through
+    the contact location (antipodal_pair finds it there), and the open fingers clear it."""
+    cylinder = trimesh.creation.cylinder(radius=0.025, height=0.12, sections=64)
+    cylinder.apply_translation([0.0, 0.0, 0.06])
+    assert antipodal_pair(MeshQuery(cylinder), np.array([0.0, 0.0, 0.06]),
+                          np.array([1.0, 0.0, 0.0])) is not None
+    grasps = grasps_at(cylinder, (0.025, 0.0, 0.06), RigidTransform())
+    assert any(abs(g.width - 0.05) < 0.002 for g in grasps)
+
+
+def test_first_grasps_approach_from_distinct_directions(grasped):
+    _, _, grasps = grasped
+    first = [g.X_OG.rotation().col(2) for g in grasps[:3]]
+    for i in range(3):
+        for j in range(i):
+            assert first[i] @ first[j] < np.cos(np.radians(25.0))
+    assert diverse(grasps) == grasps  # already in diverse order
+
+
+def _grasp(approach, score: float) -> Grasp:
+    z = np.asarray(approach, float) / np.linalg.norm(approach)
+    y = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
+    y /= np.linalg.norm(y)
+    R = RotationMatrix(np.column_stack([np.cross(y, z), y, z]))
+    return Grasp(RigidTransform(R, np.zeros(3)), 0.01, score)
+
+
+def test_diverse_puts_distinct_approaches_first():
+    down = _grasp([0, 0, -1], 1.0)
+    down_twin = _grasp([np.sin(0.1), 0, -np.cos(0.1)], 0.9)  # 6 degrees off
+    side = _grasp([1, 0, 0], 0.8)
+    side_twin = _grasp([np.cos(0.2), np.sin(0.2), 0], 0.7)  # 11 degrees off
+    slant = _grasp([1, 0, -1], 0.6)  # 45 degrees from both
+    ordered = diverse([down, down_twin, side, side_twin, slant])
+    assert ordered == [down, side, slant, down_twin, side_twin]
+    assert diverse([]) == []
+
+
+@pytest.mark.parametrize("width, opening", [(0.005, 0.03), (0.018, 0.043),
+                                            (MAX_WIDTH, HAND_MAX_OPENING)])
+def test_opening_leaves_room_but_not_more_than_the_hand(width, opening):
+    g = Grasp(RigidTransform(), width, 0.0)
+    assert g.opening == pytest.approx(opening)
+    assert width < g.opening <= HAND_MAX_OPENING
+
+
+def test_pre_grasp_backs_off_along_the_approach():
+    X_WG = RigidTransform(RotationMatrix.MakeYRotation(np.pi), [0.4, 0.1, 1.0])  # z down
+    X_WP = pre_grasp(X_WG)
+    np.testing.assert_allclose(X_WP.translation(), [0.4, 0.1, 1.0 + APPROACH], atol=1e-12)
+    np.testing.assert_allclose(X_WP.rotation().matrix(), X_WG.rotation().matrix())
+    np.testing.assert_allclose(pre_grasp(X_WG, 0.02).translation(), [0.4, 0.1, 1.02],
+                               atol=1e-12)
+
+
+def test_pinch_approach_ends_at_the_grasp(grasped):
+    g = grasped[2][0]
+    X_WG = X_WO_UPRIGHT.multiply(g.X_OG)
+    path = g.approach(X_WG)
+    np.testing.assert_allclose(path[0].GetAsMatrix4(), pre_grasp(X_WG).GetAsMatrix4())
+    np.testing.assert_allclose(path[-1].GetAsMatrix4(), X_WG.GetAsMatrix4())
+    for X in path:  # straight down the approach axis, never turning
+        np.testing.assert_allclose(X.rotation().matrix(), X_WG.rotation().matrix())
+        off = X_WG.translation() - X.translation()
+        np.testing.assert_allclose(off, (off @ X_WG.rotation().col(2)) *
+                                   X_WG.rotation().col(2), atol=1e-12)
+
+
+def test_antipodal_pair_on_the_lever():
+    query = MeshQuery(_lever())
+    point = np.array([0.003, 0.0, 0.05])
+    centre, width, alignment = antipodal_pair(query, point, np.array([1.0, 0.0, 0.0]))
+    np.testing.assert_allclose(centre, [0.0, 0.0, 0.05], atol=1e-4)
+    assert width == pytest.approx(0.018, abs=1e-4)
+    assert alignment == pytest.approx(1.0, abs=1e-4)
+    diagonal = np.array([1.0, 1.0, 0.0]) / np.sqrt(2)  # normals 45 degrees off the axis
+    assert antipodal_pair(query, point, diagonal) is None
+    assert antipodal_pair(query, np.array([0.0, 0.1, 0.05]), np.array([1.0, 0, 0])) is None
+    # a hand that opens less than the lever is wide finds no crossing
+    assert antipodal_pair(query, point, np.array([1.0, 0, 0]), max_width=0.01) is None
+
+
+def test_mesh_query_on_the_lever():
+    query = MeshQuery(_lever())
+    p, n = query.closest(np.array([0.03, 0.0, 0.05]))
+    np.testing.assert_allclose(p, [0.009, 0.0, 0.05], atol=1e-6)
+    np.testing.assert_allclose(np.abs(n), [1.0, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(query.distance(np.array([[0.03, 0, 0.05], [0, 0, 0.12]])),
+                               [0.021, 0.03], atol=1e-6)
+    hits = query.crossings(np.array([-0.05, 0.0, 0.05]), np.array([1.0, 0.0, 0.0]), 0.1)
+    np.testing.assert_allclose([s for s, _ in hits], [0.041, 0.059], atol=1e-5)
+    assert query.crossings(np.array([-0.05, 0.0, 0.05]), np.array([1.0, 0, 0]), 0.03) == []

@@ -1,0 +1,303 @@
+"""The planning model (FR3 + reconstructed meshes) and its IK and RRT-Connect algorithms.
+
+Obstacles are trimesh boxes written as OBJ convex parts, the way ModelBuilder's CoACD parts
+reach the planner.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import trimesh
+from pydrake.math import RigidTransform, RotationMatrix
+
+from dishwash.manipulation.messages import MeshBody
+from dishwash.manipulation.planning import (
+    pose_error,
+    rrt_connect,
+    shortcut,
+    solve_ik,
+    solve_ik_path,
+)
+from dishwash.manipulation.planning_model import build_planning_model, densify
+from dishwash.world.fr3 import Q_READY, joint_limits, make_control_plant
+
+BASE = RigidTransform()
+#: A configuration reachable without trouble (Q_READY, turned and bent a little).
+Q_KNOWN = Q_READY + np.array([0.3, 0.2, 0.0, 0.3, 0.0, -0.1, 0.0])
+#: The same posture as Q_READY, turned to either side of a wall in front of the robot.
+Q_RIGHT = Q_READY + np.array([-1.0, 0, 0, 0, 0, 0, 0])
+Q_LEFT = Q_READY + np.array([1.0, 0, 0, 0, 0, 0, 0])
+
+
+@pytest.fixture(scope="module")
+def parts_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("parts")
+
+
+def box_part(folder, name, lo, hi) -> str:
+    """An OBJ box from corner lo to corner hi (in its body's frame)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    path = folder / f"{name}.obj"
+    transform = trimesh.transformations.translation_matrix((lo + hi) / 2)
+    trimesh.creation.box(extents=hi - lo, transform=transform).export(path)
+    return str(path)
+
+
+def box_around(folder, name, center, size) -> str:
+    center = np.asarray(center, float)
+    return box_part(folder, name, center - np.asarray(size) / 2, center + np.asarray(size) / 2)
+
+
+@pytest.fixture(scope="module")
+def free_model():
+    return build_planning_model(X_WBase=BASE, bodies=[])
+
+
+@pytest.fixture(scope="module")
+def wall(parts_dir):
+    """A wall in the x-z plane in front of the robot, up to 0.55 m."""
+    return MeshBody("wall", (box_part(parts_dir, "wall", [0.2, -0.01, 0.0], [0.8, 0.01, 0.55]),))
+
+
+@pytest.fixture(scope="module")
+def wall_model(wall):
+    return build_planning_model(X_WBase=BASE, bodies=[wall])
+
+
+def X_WHand(model, q) -> RigidTransform:
+    context = model.checker.UpdatePositions(model.full_q(q))
+    return model.plant.GetBodyByName("fr3_hand", model.hand).EvalPoseInWorld(context)
+
+
+# --- the planning model ---------------------------------------------------------------------
+
+def test_model_plans_the_arm_with_fingers_held(free_model):
+    model = free_model
+    assert model.plant.num_positions() == 9
+    q = model.full_q(Q_KNOWN)
+    np.testing.assert_array_equal(model.arm_q(q), Q_KNOWN)
+    np.testing.assert_allclose(q[model.finger_indices], [0.04, 0.04])
+    control, fr3, _ = make_control_plant()
+    limits = joint_limits(control, fr3)
+    np.testing.assert_array_equal(model.lower, limits["lower"])
+    np.testing.assert_array_equal(model.upper, limits["upper"])
+    # the tcp is the control plant's
+    context = control.CreateDefaultContext()
+    control.SetPositions(context, fr3, Q_KNOWN)
+    X = control.GetFrameByName("tcp").CalcPoseInWorld(context)
+    assert max(pose_error(model.X_WG(Q_KNOWN), X)) < 1e-9
+    # the capsules of links two joints apart overlap, and are filtered: the robot is free
+    assert model.config_free(Q_READY) and model.config_free(Q_KNOWN)
+    assert 0.0 < model.clearance(Q_READY) < 1.0
+    with pytest.raises(ValueError, match="7 joints"):
+        model.full_q(np.zeros(9))
+    closed = build_planning_model(X_WBase=BASE, bodies=[], opening=0.0)
+    assert closed.config_free(Q_READY)  # the pads touch each other: filtered
+
+
+def test_model_rejects_bad_bodies(parts_dir, wall):
+    part = wall.parts[0]
+    with pytest.raises(ValueError, match="parent 'table'"):
+        build_planning_model(X_WBase=BASE, bodies=[MeshBody("a", (part,), parent="table")])
+    with pytest.raises(ValueError, match="does not exist"):
+        build_planning_model(X_WBase=BASE,
+                             bodies=[MeshBody("a", (str(parts_dir / "missing.obj"),))])
+    with pytest.raises(ValueError, match="used twice"):
+        build_planning_model(X_WBase=BASE, bodies=[wall, wall])
+    with pytest.raises(ValueError, match="touching"):
+        build_planning_model(X_WBase=BASE, bodies=[wall], touching=["bowl"])
+    with pytest.raises(ValueError, match="opening"):
+        build_planning_model(X_WBase=BASE, bodies=[], opening=0.2)
+
+
+def test_model_of_fifty_parts_builds_fast(parts_dir, free_model):
+    """50 pebbles (162-vertex convex parts) in a layer at the height of Q_READY's tcp."""
+    tcp = free_model.X_WG(Q_READY).translation()
+    parts = []
+    for i in range(50):
+        sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.03)
+        sphere.apply_translation(tcp + [0.07 * (i % 5 - 2), 0.07 * (i // 5 - 4.5), 0.0])
+        parts.append(str(parts_dir / f"pebble{i:02d}.obj"))
+        sphere.export(parts[-1])
+    start = time.perf_counter()
+    model = build_planning_model(X_WBase=BASE, bodies=[MeshBody("pebbles", tuple(parts))])
+    elapsed = time.perf_counter() - start
+    assert elapsed < 3.0  # about 0.3 s on 2 cores
+    assert not model.config_free(Q_READY)
+    behind = Q_READY + np.array([2.0, 0, 0, 0, 0, 0, 0])
+    assert model.config_free(behind)
+
+
+def test_held_object_is_carried(parts_dir, free_model):
+    """A box held at the tcp, reaching 28 cm beyond it: a block there is hit by the box, not
+    by the robot. The box overlaps the finger pads, which the model filters."""
+    held = MeshBody("tray", (box_part(parts_dir, "tray", [-0.025, -0.047, -0.02],
+                                      [0.025, 0.047, 0.28]),), RigidTransform(), "hand")
+    tip = free_model.X_WG(Q_READY).multiply([0.0, 0.0, 0.30])
+    block = MeshBody("block", (box_around(parts_dir, "block", tip + [0, 0, -0.02], [0.12] * 3),))
+    robot_only = build_planning_model(X_WBase=BASE, bodies=[block])
+    carrying = build_planning_model(X_WBase=BASE, bodies=[block, held])
+    held_only = build_planning_model(X_WBase=BASE, bodies=[held])
+    assert robot_only.config_free(Q_READY)
+    assert held_only.config_free(Q_READY)
+    assert carrying.checker.IsCollisionFilteredBetween(
+        carrying.body("tray"), carrying.plant.GetBodyByName("fr3_leftfinger"))
+    assert not carrying.config_free(Q_READY)
+    assert carrying.clearance(Q_READY) < 0.0
+    # it moves with the hand: turned away from the block, the box is clear
+    assert carrying.config_free(Q_LEFT)
+
+
+# --- inverse kinematics ---------------------------------------------------------------------
+
+def test_ik_reaches_a_reachable_pose(free_model):
+    X = free_model.X_WG(Q_KNOWN)
+    result = solve_ik(free_model, X, Q_READY, rng=np.random.default_rng(0))
+    assert result.success and result.reason == "" and result.attempts >= 1
+    dp, angle = pose_error(free_model.X_WG(result.q), X)
+    assert dp < 0.004 and angle < 0.04
+    assert free_model.config_free(result.q) and free_model.within_limits(result.q)
+    assert not result.q.flags.writeable
+
+
+@pytest.mark.parametrize("where, reason", [
+    (RigidTransform([2.0, 0.0, 0.5]), "beyond reach"),
+    (RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.0, 0.0, 1.45]), "unreachable"),
+])
+def test_ik_reports_an_unreachable_pose(free_model, where, reason):
+    result = solve_ik(free_model, where, Q_READY, rng=np.random.default_rng(0), starts=4)
+    assert not result.success and result.q is None
+    assert result.reason.startswith(reason)
+
+
+def test_ik_keeps_its_distance_from_a_box(parts_dir, free_model):
+    """A box where the elbow of the natural answer would be: the answer goes around it (or the
+    failure is reported)."""
+    X = free_model.X_WG(Q_KNOWN)
+    natural = solve_ik(free_model, X, Q_READY, rng=np.random.default_rng(0))
+    context = free_model.checker.UpdatePositions(free_model.full_q(natural.q))
+    elbow = free_model.plant.GetBodyByName("fr3_link4").EvalPoseInWorld(context).translation()
+    box = MeshBody("box", (box_around(parts_dir, "elbow_box", elbow, [0.12] * 3),))
+    model = build_planning_model(X_WBase=BASE, bodies=[box])
+    assert not model.config_free(natural.q)
+    result = solve_ik(model, X, Q_READY, min_distance=0.01, rng=np.random.default_rng(0))
+    if result.success:
+        assert model.config_free(result.q)
+        assert model.clearance(result.q) >= 0.01
+        dp, angle = pose_error(model.X_WG(result.q), X)
+        assert dp < 0.004 and angle < 0.04
+    else:
+        assert result.reason in ("in collision", "unreachable")
+
+
+def test_ik_for_a_grasp_filters_the_grasped_object(parts_dir, free_model):
+    """The pads touch the object being grasped: `touching` lets the hand touch it."""
+    X_WG = free_model.X_WG(Q_KNOWN)
+    cube = box_around(parts_dir, "cube", [0.0, 0.0, 0.0], [0.03, 0.09, 0.03])
+    bowl = MeshBody("bowl", (cube,), X_WG)
+    strict = build_planning_model(X_WBase=BASE, bodies=[bowl])
+    grasping = build_planning_model(X_WBase=BASE, bodies=[bowl], touching=["bowl"])
+    assert not strict.config_free(Q_KNOWN)
+    assert grasping.config_free(Q_KNOWN)
+    result = solve_ik(grasping, X_WG, Q_READY, rng=np.random.default_rng(0))
+    assert result.success, result.reason
+
+
+def test_ik_path_is_continuous(free_model):
+    X0 = free_model.X_WG(Q_KNOWN)
+    down = [RigidTransform(X0.rotation(), X0.translation() - [0.0, 0.0, 0.01 * i])
+            for i in range(8)]
+    result = solve_ik_path(free_model, down, Q_KNOWN, rng=np.random.default_rng(0))
+    assert result.success and result.q.shape == (8, 7) and result.failed_index is None
+    assert np.max(np.abs(np.diff(result.q, axis=0))) < 0.1
+    for q, X in zip(result.q, down, strict=True):
+        dp, angle = pose_error(free_model.X_WG(q), X)
+        assert dp < 0.004 and angle < 0.04
+    broken = down[:3] + [RigidTransform([2.0, 0.0, 0.5])] + down[3:]
+    result = solve_ik_path(free_model, broken, Q_KNOWN, rng=np.random.default_rng(0))
+    assert not result.success and result.q is None and result.failed_index == 3
+    assert "beyond reach" in result.reason
+
+
+# --- RRT-Connect ----------------------------------------------------------------------------
+
+def assert_fine_path(model, path, q_start, q_goal):
+    assert path is not None
+    np.testing.assert_array_equal(path[0], q_start)
+    np.testing.assert_array_equal(path[-1], q_goal)
+    assert np.max(np.linalg.norm(np.diff(path, axis=0), axis=1)) <= 0.1 + 1e-12
+    assert all(model.within_limits(q) for q in path)
+    samples = densify(path, 0.005)
+    assert all(model.config_free(q) for q in samples)
+
+
+def test_rrt_connect_goes_around_a_wall(wall_model):
+    model = wall_model
+    assert model.config_free(Q_RIGHT) and model.config_free(Q_LEFT)
+    assert not model.edge_free(Q_RIGHT, Q_LEFT)
+    assert not model.path_free([Q_RIGHT, Q_LEFT])
+    path = rrt_connect(model, Q_RIGHT, Q_LEFT, rng=np.random.default_rng(0))
+    assert_fine_path(model, path, Q_RIGHT, Q_LEFT)
+    assert model.path_free(path, step=0.005)
+    again = rrt_connect(model, Q_RIGHT, Q_LEFT, rng=np.random.default_rng(0))
+    np.testing.assert_array_equal(path, again)
+
+
+def test_rrt_connect_takes_the_straight_line_when_free(free_model):
+    path = rrt_connect(free_model, Q_RIGHT, Q_READY, rng=np.random.default_rng(0))
+    assert_fine_path(free_model, path, Q_RIGHT, Q_READY)
+    direction = (Q_READY - Q_RIGHT) / np.linalg.norm(Q_READY - Q_RIGHT)
+    offsets = path - Q_RIGHT
+    np.testing.assert_allclose(offsets - np.outer(offsets @ direction, direction), 0,
+                               atol=1e-12)
+
+
+def test_rrt_connect_fails_when_the_goal_is_in_collision(parts_dir, free_model):
+    block = MeshBody("block", (box_part(parts_dir, "hand_block", [-0.03, -0.03, 0.05],
+                                        [0.03, 0.03, 0.12]),), X_WHand(free_model, Q_READY))
+    model = build_planning_model(X_WBase=BASE, bodies=[block])
+    assert not model.config_free(Q_READY)
+    assert rrt_connect(model, Q_LEFT, Q_READY, rng=np.random.default_rng(0)) is None
+    assert rrt_connect(model, Q_READY, Q_LEFT, rng=np.random.default_rng(0)) is None
+
+
+def test_rrt_connect_fails_when_the_goal_is_enclosed(parts_dir, free_model):
+    """The hand in a closed box; the wrist comes out through a hole the hand cannot pass."""
+    t, h = 0.01, 0.055  # wall thickness, half width of the hole around fr3_link7
+    x0, x1, y0, y1, z0, z1 = -0.07, 0.11, -0.125, 0.125, -0.015, 0.24  # inside, hand frame
+    walls = {
+        "bottom": ([x0 - t, y0 - t, z1], [x1 + t, y1 + t, z1 + t]),
+        "back": ([x0 - t, y0 - t, z0 - t], [x0, y1 + t, z1]),
+        "front": ([x1, y0 - t, z0 - t], [x1 + t, y1 + t, z1]),
+        "right": ([x0, y0 - t, z0 - t], [x1, y0, z1]),
+        "left": ([x0, y1, z0 - t], [x1, y1 + t, z1]),
+        "top_back": ([x0, y0, z0 - t], [-h, y1, z0]),
+        "top_front": ([h, y0, z0 - t], [x1, y1, z0]),
+        "top_right": ([-h, y0, z0 - t], [h, -h, z0]),
+        "top_left": ([-h, h, z0 - t], [h, y1, z0]),
+    }
+    parts = tuple(box_part(parts_dir, f"cage_{k}", lo, hi) for k, (lo, hi) in walls.items())
+    cage = MeshBody("cage", parts, X_WHand(free_model, Q_READY))
+    model = build_planning_model(X_WBase=BASE, bodies=[cage])
+    assert model.config_free(Q_READY) and model.config_free(Q_LEFT)
+    path = rrt_connect(model, Q_LEFT, Q_READY, rng=np.random.default_rng(0),
+                       max_iterations=300)
+    assert path is None
+
+
+def test_shortcut_straightens_a_detour(free_model):
+    detour = np.array([Q_RIGHT, Q_RIGHT + [0, 0.3, 0, 0, 0, 0, 0],
+                       Q_READY + [0, 0.3, 0, 0, 0, 0, 0], Q_READY])
+    short = shortcut(free_model, densify(detour, 0.1), np.random.default_rng(0),
+                     iterations=200)
+    np.testing.assert_array_equal(short[0], Q_RIGHT)
+    np.testing.assert_array_equal(short[-1], Q_READY)
+
+    def length(p):
+        return np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1))
+
+    assert length(short) < 0.8 * length(detour)
+    assert free_model.path_free(short, step=0.005)

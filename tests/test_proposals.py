@@ -1,0 +1,209 @@
+"""Alternative object trajectories: the demonstration first, and every proposal keeps the
+demonstration's contacts (a dish that stood on the counter or in the rack still stands
+there on its base, a dish under the stream keeps its middle in the water) and its timing;
+a symmetric dish is offered a full turn of grips on the same trajectory."""
+
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+
+from dishwash.manipulation.execution import PlanRequest
+from dishwash.manipulation.proposals import (
+    TILTS,
+    TURN_STEPS,
+    KeyPose,
+    PoseProposer,
+    Proposal,
+    keeps_contacts,
+    propose,
+)
+
+CENTRE_O = np.array([0.0, 0.0, 0.03])  # the bowl's middle, above its base (propose's default)
+STREAM_XY = np.array([0.52, 0.04])
+STREAM_RADIUS = 0.015
+ENV, WATER = ("environment",), ("water",)
+
+
+def in_stream(p_W) -> bool:
+    """The water: a vertical column 1.5 cm in radius round STREAM_XY, from the outlet down
+    to the sink."""
+    p = np.asarray(p_W, float).ravel()
+    return bool(np.linalg.norm(p[:2] - STREAM_XY) < STREAM_RADIUS and 0.85 < p[2] < 1.25)
+
+
+def _with_centre_at(rpy, c_W, centre_O=CENTRE_O) -> RigidTransform:
+    """The pose with orientation `rpy` whose point centre_O is at c_W."""
+    R = RotationMatrix(RollPitchYaw(*rpy))
+    return RigidTransform(R, np.asarray(c_W, float) - R.multiply(centre_O))
+
+
+def _trajectory(centre_O=CENTRE_O) -> list[KeyPose]:
+    """A washed bowl: on the counter, up, under the stream (tilted), up, in the rack."""
+    return [
+        KeyPose(0.0, RigidTransform(RotationMatrix.MakeZRotation(0.3), [0.30, -0.25, 0.90]), ENV),
+        KeyPose(1.5, RigidTransform(RollPitchYaw(0.1, 0.0, 0.3), [0.40, -0.10, 1.05])),
+        KeyPose(3.0, _with_centre_at((0.4, 0.0, 0.3), [*STREAM_XY + 0.004, 1.0], centre_O),
+                WATER),
+        KeyPose(4.0, _with_centre_at((0.9, 0.2, 0.3), [*STREAM_XY - 0.003, 1.02], centre_O),
+                WATER),
+        KeyPose(5.5, RigidTransform(RollPitchYaw(-0.2, 0.1, 1.0), [0.65, 0.25, 1.10])),
+        KeyPose(7.0, RigidTransform(RotationMatrix.MakeZRotation(1.2), [0.70, 0.35, 0.95]), ENV),
+    ]
+
+
+@pytest.fixture(scope="module")
+def demo():
+    return _trajectory()
+
+
+@pytest.fixture(scope="module", params=[("z", True), ("z", False), ("none", True),
+                                        ("none", False)], ids=lambda p: f"{p[0]}-tilt{p[1]}")
+def proposals(request, demo):
+    symmetry, tilt = request.param
+    return symmetry, tilt, propose(demo, symmetry, centre_O=CENTRE_O,
+                                   stream_xy=tuple(STREAM_XY), tilt=tilt)
+
+
+def test_the_demonstration_touches_what_it_says(demo):
+    for k in demo:
+        assert in_stream(k.X_WO.multiply(CENTRE_O)) == ("water" in k.touching)
+
+
+def test_first_proposal_is_the_demonstration(demo, proposals):
+    _, _, out = proposals
+    first = out[0]
+    assert first.turn == 0.0 and tuple(first.tilt) == (0.0, 0.0)
+    assert first.change == 0.0
+    assert len(first.poses) == len(demo)
+    for k, p in zip(demo, first.poses, strict=True):
+        assert (p.time, p.touching) == (k.time, k.touching)
+        np.testing.assert_allclose(p.X_WO.GetAsMatrix4(), k.X_WO.GetAsMatrix4(), atol=1e-12)
+
+
+def test_proposals_are_in_order_of_change(proposals):
+    _, _, out = proposals
+    changes = [p.change for p in out]
+    assert changes == sorted(changes)
+
+
+def _same_poses(a, b, atol=1e-12):
+    assert len(a) == len(b)
+    for k, q in zip(a, b, strict=True):
+        assert (q.time, q.touching) == (k.time, k.touching)
+        np.testing.assert_allclose(q.X_WO.GetAsMatrix4(), k.X_WO.GetAsMatrix4(), atol=atol)
+
+
+def test_full_turn_of_grips_about_the_symmetry_axis(proposals):
+    """A bowl turned about its axis looks the same: the trajectory stays, the grip turns."""
+    symmetry, _, out = proposals
+    by_tilt = {}
+    for p in out:
+        by_tilt.setdefault(tuple(np.round(p.tilt, 9)), []).append(p)
+    for same_tilt in by_tilt.values():
+        turns = sorted(round(np.degrees(p.turn)) % 360 for p in same_tilt)
+        assert turns == (list(range(0, 360, 360 // TURN_STEPS)) if symmetry == "z" else [0])
+        for p in same_tilt:
+            _same_poses(same_tilt[0].poses, p.poses)
+            np.testing.assert_allclose(
+                p.grip().rotation().matrix(), RotationMatrix.MakeZRotation(p.turn).matrix())
+            np.testing.assert_allclose(p.grip().translation(), np.zeros(3))
+    assert TURN_STEPS == 12
+
+
+def test_tilts_only_when_allowed(demo, proposals):
+    symmetry, tilt, out = proposals
+    tilts = {tuple(np.round(np.degrees(p.tilt), 6)) for p in out}
+    if tilt:  # about a point in the stream, 10 degrees keep the dish in it
+        assert tilts == {(0.0, 0.0), (-10.0, 0.0), (10.0, 0.0), (0.0, -10.0), (0.0, 10.0)}
+        assert len(out) == (TURN_STEPS if symmetry == "z" else 1) * (1 + 2 * len(TILTS))
+        return
+    assert tilts == {(0.0, 0.0)}
+    assert len(out) == (TURN_STEPS if symmetry == "z" else 1)
+    for p in out:
+        _same_poses(demo, p.poses)
+
+
+def test_every_proposal_keeps_the_contacts_and_timing(demo, proposals):
+    _, _, out = proposals
+    for p in out:
+        assert isinstance(p, Proposal)
+        assert [(q.time, q.touching) for q in p.poses] == [(k.time, k.touching) for k in demo]
+        for k, q in zip(demo, p.poses, strict=True):
+            if "environment" in k.touching:  # still standing on its base, where it stood
+                np.testing.assert_allclose(q.X_WO.rotation().col(2), [0, 0, 1], atol=1e-9)
+                np.testing.assert_allclose(q.X_WO.GetAsMatrix4(), k.X_WO.GetAsMatrix4(),
+                                           atol=1e-12)
+            if "water" in k.touching:
+                assert in_stream(q.X_WO.multiply(CENTRE_O)), (p.turn, p.tilt, q.time)
+
+
+def test_tilts_turn_the_dish_about_its_middle(demo, proposals):
+    _, _, out = proposals
+    for p in out:
+        for k, q in zip(demo, p.poses, strict=True):
+            np.testing.assert_allclose(q.X_WO.multiply(CENTRE_O), k.X_WO.multiply(CENTRE_O),
+                                       atol=1e-9)
+            R = k.X_WO.rotation().inverse().multiply(q.X_WO.rotation())
+            angle = np.arccos(np.clip((np.trace(R.matrix()) - 1) / 2, -1, 1))
+            if "environment" in k.touching:
+                assert angle < 1e-9
+            else:
+                assert angle == pytest.approx(np.hypot(*p.tilt), abs=1e-6)
+
+
+def test_keeps_contacts_keeps_the_stream_on_the_same_spot():
+    """The stream's axis crossed the dish at one spot (at the dish's height): a proposal
+    keeps the water when that spot stays within 2 cm of the axis."""
+    water = _trajectory()[2]
+    X = water.X_WO
+
+    def moved(dx):
+        return RigidTransform(X.rotation(), X.translation() + [dx, 0.0, 0.0])
+
+    assert keeps_contacts(water, X, tuple(STREAM_XY))
+    assert keeps_contacts(water, moved(0.015), tuple(STREAM_XY))
+    assert not keeps_contacts(water, moved(0.03), tuple(STREAM_XY))
+    assert keeps_contacts(water, moved(0.03), None)  # no stream known: nothing to keep
+    air = KeyPose(1.0, X)
+    assert keeps_contacts(air, moved(0.3), tuple(STREAM_XY))
+
+
+def test_tilts_that_move_the_stream_off_the_spot_are_dropped(demo):
+    """Tilted about a point high above the base, the dish swings the spot under the stream
+    more than 2 cm away: those tilts are not proposed; the demonstration and its turns are."""
+    high = np.array([0.0, 0.0, 0.25])
+    out = propose(demo, "z", centre_O=high, stream_xy=tuple(STREAM_XY))
+    every = propose(demo, "z", centre_O=high, stream_xy=None)
+    assert len(every) == TURN_STEPS * (1 + 2 * len(TILTS))
+    assert TURN_STEPS <= len(out) < len(every)
+    _same_poses(demo, out[0].poses)
+    assert out[0].turn == 0.0 and not any(out[0].tilt)
+    assert sum(not any(p.tilt) for p in out) == TURN_STEPS
+
+
+def _request(poses, symmetry="z", tilt=True, step=4) -> PlanRequest:
+    return PlanRequest(step=step, kind="follow", poses=tuple(poses), symmetry=symmetry,
+                       tilt=tilt, stream_xy=tuple(STREAM_XY))
+
+
+@pytest.mark.parametrize("symmetry, tilt", [("z", True), ("none", False)])
+def test_pose_proposer_system(demo, symmetry, tilt):
+    proposer = PoseProposer()
+    assert proposer.num_input_ports() == 1 and proposer.num_output_ports() == 1
+    context = proposer.CreateDefaultContext()
+    proposer.GetInputPort("request").FixValue(context, _request(demo, symmetry, tilt))
+    step, out = proposer.GetOutputPort("proposals").Eval(context)
+    assert step == 4
+    expected = propose(demo, symmetry, stream_xy=tuple(STREAM_XY), tilt=tilt)
+    assert len(out) == len(expected) == (12 * 5 if symmetry == "z" else 1)
+    for a, b in zip(out, expected, strict=True):
+        assert (a.turn, tuple(a.tilt)) == (b.turn, tuple(b.tilt))
+        _same_poses(b.poses, a.poses)
+    _same_poses(demo, out[0].poses)
+
+
+def test_pose_proposer_without_poses():
+    proposer = PoseProposer()
+    context = proposer.CreateDefaultContext()
+    proposer.GetInputPort("request").FixValue(context, _request((), step=2))
+    assert proposer.GetOutputPort("proposals").Eval(context) == (2, [])

@@ -1,0 +1,237 @@
+import numpy as np
+import pytest
+from pydrake.multibody.optimization import CalcGridPointsOptions, Toppra
+from pydrake.trajectories import PiecewisePolynomial
+
+from dishwash.manipulation import retiming
+from dishwash.manipulation.messages import TimedTrajectory
+from dishwash.manipulation.retiming import (
+    HOLD_DURATION,
+    MARGIN,
+    JointPath,
+    Retimed,
+    RetimingError,
+    ToppraRetimer,
+    path_through,
+    retime,
+)
+from dishwash.world.fr3 import ACCELERATION_LIMIT, joint_limits, make_control_plant
+
+_plant, _fr3, _ = make_control_plant()
+LIMITS = joint_limits(_plant, _fr3)
+V, A = LIMITS["velocity"], ACCELERATION_LIMIT
+
+
+def random_waypoints(seed: int, n: int | None = None, inner: float = 0.9) -> np.ndarray:
+    """n (default 3 to 6) waypoints in the middle `inner` fraction of each joint's range."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(3, 7)) if n is None else n
+    lower, upper = LIMITS["lower"], LIMITS["upper"]
+    return lower + (upper - lower) * ((1 - inner) / 2 + inner * rng.random((n, 7)))
+
+
+def make_path(kind: str, waypoints: np.ndarray) -> PiecewisePolynomial:
+    n = len(waypoints)
+    if kind == "through":
+        return path_through(waypoints)
+    if kind == "spline":  # over [0, 1], zero end velocities
+        zero = np.zeros(7)
+        return PiecewisePolynomial.CubicWithContinuousSecondDerivatives(
+            np.linspace(0, 1, n), waypoints.T, zero, zero)
+    if kind == "first_order_hold":  # corners at the waypoints, over [2, 5]
+        return PiecewisePolynomial.FirstOrderHold(np.linspace(2, 5, n), waypoints.T)
+    raise ValueError(kind)
+
+
+def sampled(retimed: Retimed, dt: float = 2e-4):
+    """Positions, velocities and accelerations of the retimed trajectory every dt."""
+    trajectory = retimed.trajectory
+    t = np.arange(0.0, retimed.duration, dt)
+    q = np.array([trajectory.value(ti).ravel() for ti in t])
+    v = np.array([trajectory.EvalDerivative(ti, 1).ravel() for ti in t])
+    a = np.array([trajectory.EvalDerivative(ti, 2).ravel() for ti in t])
+    return q, v, a
+
+
+def assert_within_limits(retimed: Retimed, slack: float = 1.0):
+    _, v, a = sampled(retimed)
+    assert np.all(np.abs(v) <= slack * V * (1 + 1e-9)), np.max(np.abs(v) / V)
+    assert np.all(np.abs(a) <= slack * A * (1 + 1e-9)), np.max(np.abs(a)) / A
+
+
+@pytest.mark.parametrize("kind", ["through", "spline", "first_order_hold"])
+@pytest.mark.parametrize("seed", range(3))
+def test_retimed_paths_respect_limits_and_rest_at_the_ends(kind, seed):
+    path = make_path(kind, random_waypoints(seed))
+    retimed = retime(path, velocity_limits=V, acceleration_limits=A)
+    trajectory = retimed.trajectory
+    assert retimed.grid == "default"
+    assert trajectory.start_time() == 0.0
+    assert trajectory.end_time() == pytest.approx(retimed.duration, rel=1e-12)
+    assert retimed.duration == pytest.approx(retimed.optimal_duration, rel=1e-12)
+    assert_within_limits(retimed)
+    # Toppra rides the limits it is given: margin times the true ones.
+    _, v, a = sampled(retimed)
+    assert max(np.max(np.abs(v) / V), np.max(np.abs(a)) / A) > 0.9 * MARGIN
+    np.testing.assert_allclose(trajectory.value(0.0).ravel(),
+                               path.value(path.start_time()).ravel(), atol=1e-12)
+    np.testing.assert_allclose(trajectory.value(retimed.duration).ravel(),
+                               path.value(path.end_time()).ravel(), atol=1e-9)
+    for t in (0.0, retimed.duration):
+        np.testing.assert_allclose(trajectory.EvalDerivative(t, 1).ravel(), 0.0, atol=1e-9)
+
+
+def test_first_order_hold_stops_at_each_corner():
+    waypoints = random_waypoints(4, n=4)
+    path = make_path("first_order_hold", waypoints)
+    retimed = retime(path, velocity_limits=V, acceleration_limits=A)
+    # At the corners the trajectory passes through each waypoint at rest.
+    trajectory = retimed.trajectory
+    t = np.linspace(0, retimed.duration, 20001)
+    q = np.array([trajectory.value(ti).ravel() for ti in t])
+    for waypoint in waypoints[1:-1]:
+        i = np.argmin(np.linalg.norm(q - waypoint, axis=1))
+        assert np.linalg.norm(q[i] - waypoint) < 1e-4
+        assert np.max(np.abs(trajectory.EvalDerivative(t[i], 1))) < 0.02
+
+
+def test_min_duration_stretches_uniformly_to_exactly_that():
+    path = path_through(random_waypoints(7))
+    fastest = retime(path, velocity_limits=V, acceleration_limits=A)
+    slow = retime(path, velocity_limits=V, acceleration_limits=A,
+                  min_duration=2.5 * fastest.duration)
+    assert slow.duration == pytest.approx(2.5 * fastest.duration, rel=1e-12)
+    assert slow.trajectory.end_time() == pytest.approx(slow.duration, rel=1e-12)
+    assert slow.optimal_duration == pytest.approx(fastest.duration, rel=1e-12)
+    # Time scaled by 2.5: velocities / 2.5, accelerations / 2.5².
+    assert_within_limits(slow, slack=MARGIN / 2.5 * 1.02)
+    np.testing.assert_allclose(slow.trajectory.value(slow.duration), path.value(path.end_time()),
+                               atol=1e-9)
+    np.testing.assert_allclose(slow.trajectory.value(0.4 * slow.duration),
+                               fastest.trajectory.value(0.4 * fastest.duration), atol=1e-9)
+    shorter = retime(path, velocity_limits=V, acceleration_limits=A,
+                     min_duration=0.5 * fastest.duration)
+    assert shorter.duration == pytest.approx(fastest.duration, rel=1e-12)
+
+
+def test_path_through_is_smooth_stays_within_the_joint_limits_and_drops_duplicates():
+    waypoints = random_waypoints(11, n=6, inner=0.98)
+    path = path_through(waypoints)
+    s = path.get_segment_times()
+    np.testing.assert_allclose(np.diff(s), np.linalg.norm(np.diff(waypoints, axis=0), axis=1))
+    np.testing.assert_allclose(path.vector_values(s).T, waypoints, atol=1e-12)
+    np.testing.assert_allclose(path.EvalDerivative(0.0, 1).ravel(), 0.0, atol=1e-12)
+    np.testing.assert_allclose(path.EvalDerivative(s[-1], 1).ravel(), 0.0,
+                               atol=1e-12)
+    q = path.vector_values(np.linspace(0, s[-1], 5000)).T
+    assert np.all(q >= LIMITS["lower"]) and np.all(q <= LIMITS["upper"])
+    doubled = path_through(np.repeat(waypoints, 2, axis=0))
+    np.testing.assert_allclose(doubled.get_segment_times(), s)
+    np.testing.assert_allclose(doubled.vector_values(s), path.vector_values(s))
+    # Two waypoints: the straight line.
+    line = path_through(waypoints[:2])
+    np.testing.assert_allclose(line.value(line.end_time() / 2).ravel(), waypoints[:2].mean(0))
+    with pytest.raises(ValueError, match="waypoints"):
+        path_through(np.full((3, 7), np.nan))
+
+
+@pytest.mark.parametrize("waypoints", [random_waypoints(1, n=1),
+                                       np.repeat(random_waypoints(1, n=1), 3, axis=0)])
+def test_a_path_that_does_not_move_is_held(waypoints):
+    retimed = retime(path_through(waypoints), velocity_limits=V, acceleration_limits=A)
+    assert retimed.grid == "none"
+    assert retimed.duration == HOLD_DURATION and retimed.optimal_duration == 0.0
+    np.testing.assert_allclose(retimed.trajectory.value(0.0).ravel(), waypoints[0])
+    held = retime(path_through(waypoints), velocity_limits=V, acceleration_limits=A,
+                  min_duration=2.0)
+    assert held.duration == 2.0
+    np.testing.assert_allclose(held.trajectory.value(1.0).ravel(), waypoints[0])
+
+
+def test_uniform_grid_when_toppra_fails_on_its_default_grid():
+    # A real case (found by trying seeded paths): a C2 spline over [0, 1] on which Drake's
+    # Toppra finds no solution on its default grid, but does on a uniform one.
+    rng = np.random.default_rng(24)
+    lower, upper = LIMITS["lower"], LIMITS["upper"]
+    waypoints = lower + (upper - lower) * (0.15 + 0.7 * rng.random((6, 7)))
+    path = PiecewisePolynomial.CubicWithContinuousSecondDerivatives(
+        np.linspace(0, 1, 6), waypoints.T, np.zeros(7), np.zeros(7))
+    toppra = Toppra(path, retiming._joint_chain(7),
+                    Toppra.CalcGridPoints(path, CalcGridPointsOptions()))
+    toppra.AddJointVelocityLimit(-MARGIN * V, MARGIN * V)
+    toppra.AddJointAccelerationLimit(-MARGIN * A * np.ones(7), MARGIN * A * np.ones(7))
+    assert toppra.SolvePathParameterization() is None  # the premise
+    retimed = retime(path, velocity_limits=V, acceleration_limits=A)
+    assert retimed.grid == "uniform-100"
+    assert_within_limits(retimed)
+    np.testing.assert_allclose(retimed.trajectory.value(retimed.duration).ravel(), waypoints[-1],
+                               atol=1e-9)
+
+
+class _NoSolution:
+    """Stands in for Toppra: never finds a solution."""
+
+    CalcGridPoints = staticmethod(Toppra.CalcGridPoints)
+
+    def __init__(self, path, plant, gridpoints):
+        pass
+
+    def AddJointVelocityLimit(self, lower, upper):
+        pass
+
+    def AddJointAccelerationLimit(self, lower, upper):
+        pass
+
+    def SolvePathParameterization(self):
+        return None
+
+
+def test_retiming_error_when_every_grid_fails(monkeypatch):
+    monkeypatch.setattr(retiming, "Toppra", _NoSolution)
+    with pytest.raises(RetimingError, match="default, uniform-100, uniform-200, uniform-400"):
+        retime(path_through(random_waypoints(0)), velocity_limits=V, acceleration_limits=A)
+    assert issubclass(RetimingError, ValueError)
+
+
+def test_retime_validates_its_arguments():
+    path = path_through(random_waypoints(0))
+    with pytest.raises(ValueError, match="velocity_limits"):
+        retime(path, velocity_limits=-V, acceleration_limits=A)
+    with pytest.raises(ValueError, match="acceleration_limits"):
+        retime(path, velocity_limits=V, acceleration_limits=[1.0, 2.0])
+    with pytest.raises(ValueError, match="min_duration"):
+        retime(path, velocity_limits=V, acceleration_limits=A, min_duration=-1.0)
+    with pytest.raises(ValueError, match="waypoints"):
+        JointPath(waypoints=np.zeros((3, 6)))
+
+
+def eval_retimer(path: JointPath) -> TimedTrajectory:
+    retimer = ToppraRetimer()
+    context = retimer.CreateDefaultContext()
+    retimer.GetInputPort("path").FixValue(context, path)
+    return retimer.GetOutputPort("trajectory").Eval(context)
+
+
+def test_toppra_retimer_system():
+    waypoints = random_waypoints(5)
+    path = JointPath(step=3, start_time=1.5, waypoints=waypoints, min_duration=0.0, opening=0.03,
+                     force=25.0)
+    out = eval_retimer(path)
+    assert (out.step, out.start_time, out.opening, out.force, out.failure) == (
+        3, 1.5, 0.03, 25.0, None)
+    expected = retime(path_through(waypoints), velocity_limits=V, acceleration_limits=A)
+    assert out.duration == pytest.approx(expected.duration, rel=1e-9)
+    np.testing.assert_allclose(out.q(1.5), waypoints[0], atol=1e-12)
+    np.testing.assert_allclose(out.q(1.5 + out.duration), waypoints[-1], atol=1e-9)
+    slow = eval_retimer(JointPath(step=4, waypoints=waypoints, min_duration=20.0))
+    assert slow.step == 4 and slow.duration == pytest.approx(20.0, rel=1e-12)
+
+
+def test_toppra_retimer_passes_failures_through(monkeypatch):
+    out = eval_retimer(JointPath(step=2, start_time=0.5, failure="no collision-free path"))
+    assert (out.step, out.start_time, out.failure, out.trajectory) == (
+        2, 0.5, "no collision-free path", None)
+    monkeypatch.setattr(retiming, "Toppra", _NoSolution)
+    out = eval_retimer(JointPath(step=6, waypoints=random_waypoints(0)))
+    assert out.step == 6 and out.trajectory is None
+    assert out.failure.startswith("retiming: Toppra found no time parameterization")
