@@ -9,6 +9,7 @@ from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
 from dishwash.manipulation.execution import PlanRequest
 from dishwash.manipulation.proposals import (
+    SCALES,
     TILTS,
     TURN_STEPS,
     KeyPose,
@@ -98,7 +99,7 @@ def test_full_turn_of_grips_about_the_symmetry_axis(proposals):
     symmetry, _, out = proposals
     by_tilt = {}
     for p in out:
-        by_tilt.setdefault(tuple(np.round(p.tilt, 9)), []).append(p)
+        by_tilt.setdefault((*np.round(p.tilt, 9), p.scale), []).append(p)
     for same_tilt in by_tilt.values():
         turns = sorted(round(np.degrees(p.turn)) % 360 for p in same_tilt)
         assert turns == (list(range(0, 360, 360 // TURN_STEPS)) if symmetry == "z" else [0])
@@ -115,9 +116,11 @@ def test_tilts_only_when_allowed(demo, proposals):
     tilts = {tuple(np.round(np.degrees(p.tilt), 6)) for p in out}
     if tilt:  # about a point in the stream, 10 degrees keep the dish in it
         assert tilts == {(0.0, 0.0), (-10.0, 0.0), (10.0, 0.0), (0.0, -10.0), (0.0, 10.0)}
-        assert len(out) == (TURN_STEPS if symmetry == "z" else 1) * (1 + 2 * len(TILTS))
+        assert len(out) == (TURN_STEPS if symmetry == "z" else 1) * (
+            1 + 2 * len(TILTS) + len(SCALES))
+        assert {p.scale for p in out} == {1.0, *SCALES}
         return
-    assert tilts == {(0.0, 0.0)}
+    assert tilts == {(0.0, 0.0)} and {p.scale for p in out} == {1.0}
     assert len(out) == (TURN_STEPS if symmetry == "z" else 1)
     for p in out:
         _same_poses(demo, p.poses)
@@ -147,8 +150,24 @@ def test_tilts_turn_the_dish_about_its_middle(demo, proposals):
             angle = np.arccos(np.clip((np.trace(R.matrix()) - 1) / 2, -1, 1))
             if "environment" in k.touching:
                 assert angle < 1e-9
-            else:
+            elif p.scale == 1.0:
                 assert angle == pytest.approx(np.hypot(*p.tilt), abs=1e-6)
+
+
+def test_scaled_proposals_turn_less_from_the_start_in_the_air(demo, proposals):
+    """A scaled proposal keeps `scale` of each in-air pose's turn away from the start."""
+    _, _, out = proposals
+    R0 = demo[0].X_WO.rotation()
+
+    def away(X):
+        return X.rotation().multiply(R0.inverse()).ToAngleAxis().angle()
+
+    for p in out:
+        if p.scale == 1.0 or any(p.tilt):
+            continue
+        for k, q in zip(demo, p.poses, strict=True):
+            if "environment" not in k.touching:
+                assert away(q.X_WO) == pytest.approx(p.scale * away(k.X_WO), abs=1e-6)
 
 
 def test_keeps_contacts_keeps_the_stream_on_the_same_spot():
@@ -174,11 +193,11 @@ def test_tilts_that_move_the_stream_off_the_spot_are_dropped(demo):
     high = np.array([0.0, 0.0, 0.25])
     out = propose(demo, "z", centre_O=high, stream_xy=tuple(STREAM_XY))
     every = propose(demo, "z", centre_O=high, stream_xy=None)
-    assert len(every) == TURN_STEPS * (1 + 2 * len(TILTS))
+    assert len(every) == TURN_STEPS * (1 + 2 * len(TILTS) + len(SCALES))
     assert TURN_STEPS <= len(out) < len(every)
     _same_poses(demo, out[0].poses)
     assert out[0].turn == 0.0 and not any(out[0].tilt)
-    assert sum(not any(p.tilt) for p in out) == TURN_STEPS
+    assert sum(not any(p.tilt) and p.scale == 1.0 for p in out) == TURN_STEPS
 
 
 def _request(poses, symmetry="z", tilt=True, step=4) -> PlanRequest:
@@ -195,9 +214,9 @@ def test_pose_proposer_system(demo, symmetry, tilt):
     step, out = proposer.GetOutputPort("proposals").Eval(context)
     assert step == 4
     expected = propose(demo, symmetry, stream_xy=tuple(STREAM_XY), tilt=tilt)
-    assert len(out) == len(expected) == (12 * 5 if symmetry == "z" else 1)
+    assert len(out) == len(expected) == (12 * (5 + len(SCALES)) if symmetry == "z" else 1)
     for a, b in zip(out, expected, strict=True):
-        assert (a.turn, tuple(a.tilt)) == (b.turn, tuple(b.tilt))
+        assert (a.turn, tuple(a.tilt), a.scale) == (b.turn, tuple(b.tilt), b.scale)
         _same_poses(b.poses, a.poses)
     _same_poses(demo, out[0].poses)
 

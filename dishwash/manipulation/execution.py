@@ -42,6 +42,7 @@ logger = logging.getLogger(__name__)
 
 FIXED = ("outlet",)  # objects that never move
 FAILURES = ("pose_estimation", "motion_planning", "grasp", "other")
+TRIM = 0.015  # m: environment mesh faces farther than this from its cloud are not there
 SURVEY_FRAMES = 5  # camera frames fused into the environment model
 CLOSE_TIME = 1.2  # s for the fingers to close (or open) and settle
 GRASP_FORCE = 40.0  # N
@@ -87,12 +88,16 @@ def _anchors(params: dict, X_start_now: RigidTransform, X_start_demo: RigidTrans
 
 
 def _touching(events: list[dict], t: float, start_set: list[str]) -> tuple[str, ...]:
-    """What the object touches at time t, from its contact set at the start and the events."""
+    """What the object touches at time t, from its contact set at the start and the events
+    (at a contact's own start and end, it touches)."""
     now = set(start_set) - {"hand"}
     for e in sorted(events, key=lambda e: e["time"]):
         if e["time"] > t + 1e-6:
             break
-        (now.add if e["contact"] else now.discard)(e["with"])
+        if e["contact"]:
+            now.add(e["with"])
+        elif e["time"] < t - 1e-6:
+            now.discard(e["with"])
     return tuple(sorted(now))
 
 
@@ -365,7 +370,7 @@ class PolicyExecutor(LeafSystem):
             # The frames of the survey, fused: each voxel averages them all.
             cloud = environment_model(Cloud.concatenate(
                 [*p.survey, scene.environment.cloud]), [])
-            files = build_meshes(cloud, self._work, PLANNING_PARTS)
+            files = build_meshes(cloud, self._work, PLANNING_PARTS, trim=TRIM)
             p = replace(p, survey=(), environment=(MeshBody("environment", tuple(
                 str(f) for f in files.parts), RigidTransform(), "world"),))
             p = p.logged(t, f"environment model from {len(cloud.cloud)} points: "

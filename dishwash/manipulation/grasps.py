@@ -153,8 +153,10 @@ def grasps_at(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, *, axes: i
     down_O = X_WO.rotation().inverse().multiply([0.0, 0.0, -1.0])
     out = []
     seen = []
-    # The line may miss a thin part at the surface point itself: probe around it too.
-    probes = [c] + [c + 0.01 * d for d in _directions(14)]
+    # The line may miss a thin part at the surface point itself: probe around it too, and
+    # higher up (the fingertips keep clear of what the object stands on).
+    up = -down_O
+    probes = [c] + [c + 0.01 * d for d in _directions(14)] + [c + h * up for h in (0.01, 0.02)]
     lines = [(p, axis) for axis in _directions(axes) for p in probes
              if axis[np.argmax(np.abs(axis))] > 0]  # +axis and -axis are one closing axis
     for probe, axis in lines:
@@ -235,17 +237,18 @@ def push_point(mesh: trimesh.Trimesh, p: np.ndarray, d: np.ndarray,
 
 
 def push_contacts(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, push_O, *,
-                  approaches: int = 16, limit: int = 12) -> list[Grasp]:
+                  approaches: int = 16, limit: int = 24) -> list[Grasp]:
     """Fingertip contacts for an object the hand pushes rather than holds (a faucet lever
     beside its spout leaves no room to pinch it). `push_O` is the direction the contact
     location moved in the demonstration (object frame): the closed fingers' front goes on
-    the surface on the side it was pushed from (found by a ray cast toward the location
-    against the push), facing along the push, and slides in square to it without touching
-    the mesh before it arrives. Best first: approaching from above."""
+    the surface on the side it was pushed from, facing along the push, and slides in square
+    to it without touching the mesh before it arrives. The push may land up to 1.6 cm to
+    either side of the location, on the same face (the fingers are wider than a lever's
+    handle, and a finger beside the handle can meet the faucet). Best first: at the location,
+    approaching from above."""
     query = MeshQuery(mesh)
     d = np.asarray(push_O, float)
     d /= max(np.linalg.norm(d), 1e-12)
-    c = push_point(mesh, np.asarray(contact_O, float), d)
     n = -d  # the side the finger comes from
     down_O = X_WO.rotation().inverse().multiply([0.0, 0.0, -1.0])
     u = np.cross(n, [0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0])
@@ -253,15 +256,22 @@ def push_contacts(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, push_O
     v = np.cross(n, u)
     fingers = _closed_finger_points()
     out = []
-    for k in range(approaches):
-        a = np.cos(2 * np.pi * k / approaches) * u + np.sin(2 * np.pi * k / approaches) * v
-        x = -n
-        R = RotationMatrix(np.column_stack([x, np.cross(a, x), a]))
-        X_OG = RigidTransform(R, c + (PAD_HALF_WIDTH - PRESS) * n)
-        # sliding in backed off from the surface (the last move presses onto it)
-        path = np.vstack([X_OG.multiply((fingers - [PRESS + 2 * FINGER_CLEARANCE, 0, s]).T).T
-                          for s in np.linspace(0.0, APPROACH, 7)])
-        if query.distance(path).min() < FINGER_CLEARANCE:
-            continue
-        out.append(Grasp(X_OG, 0.0, float(a @ down_O), push=True))
+    for du, dv in [(0, 0)] + [(a * s, b * s) for s in (0.008, 0.016)
+                              for a, b in ((1, 0), (-1, 0), (0, 1), (0, -1))]:
+        p = np.asarray(contact_O, float) + du * u + dv * v
+        c = push_point(mesh, p, d)
+        if np.linalg.norm(np.cross(c - p, d)) > 1e-6 or query.distance(c[None])[0] > 0.004:
+            continue  # nothing of the object there to push
+        for k in range(approaches):
+            a = np.cos(2 * np.pi * k / approaches) * u + np.sin(2 * np.pi * k / approaches) * v
+            x = -n
+            R = RotationMatrix(np.column_stack([x, np.cross(a, x), a]))
+            X_OG = RigidTransform(R, c + (PAD_HALF_WIDTH - PRESS) * n)
+            # sliding in backed off from the surface (the last move presses onto it)
+            path = np.vstack([X_OG.multiply((fingers - [PRESS + 2 * FINGER_CLEARANCE, 0, s]).T).T
+                              for s in np.linspace(0.0, APPROACH, 7)])
+            if query.distance(path).min() < FINGER_CLEARANCE:
+                continue
+            score = float(a @ down_O) - 20.0 * np.hypot(du, dv)
+            out.append(Grasp(X_OG, 0.0, score, push=True))
     return sorted(out, key=lambda g: -g.score)[:limit]

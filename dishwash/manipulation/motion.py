@@ -22,7 +22,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
 from dishwash.manipulation.grasps import Grasp
-from dishwash.manipulation.planning import rrt_connect, solve_ik_path
+from dishwash.manipulation.planning import rrt_connect, solve_ik, solve_ik_path
 from dishwash.manipulation.planning_model import build_planning_model
 from dishwash.manipulation.retiming import JointPath
 
@@ -122,10 +122,11 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
             if follow:
                 carry = models.get(_without_held(request.bodies), request.touching,
                                    max(grasp.width, 0.0))
-                f = solve_ik_path(carry, _subsample(follow, FEASIBILITY_POSES), r.q[-1],
-                                  rng=rng, starts=1, max_jump=2.5, min_distance=0.0)
-                if not f.success:
-                    reasons.append(f"carrying: {f.reason}")
+                bad = next(((k, f) for k, X in enumerate(_subsample(follow, FEASIBILITY_POSES))
+                            if not (f := solve_ik(carry, X, r.q[-1], rng=rng, starts=3,
+                                                  min_distance=0.0)).success), None)
+                if bad is not None:
+                    reasons.append(f"carrying: key pose {bad[0]}: {bad[1].reason}")
                     continue
             # the grasp in the request's frame (the start pose is never tilted)
             X_OG = X_ref.inverse().multiply(X_WO).multiply(X_OG)
@@ -176,8 +177,10 @@ class IkSolver(LeafSystem):
         self._request = self.DeclareAbstractInputPort("request", AbstractValue.Make(object()))
         self._proposals = self.DeclareAbstractInputPort("proposals",
                                                         AbstractValue.Make((-1, [])))
-        self.DeclareAbstractOutputPort("plan", lambda: AbstractValue.Make(IkPlan()),
-                                       self._calc)
+        # Depends on the inputs only (not on time): computed once per executor step.
+        self.DeclareAbstractOutputPort(
+            "plan", lambda: AbstractValue.Make(IkPlan()), self._calc,
+            prerequisites_of_calc={self._request.ticket(), self._proposals.ticket()})
 
     @property
     def models(self) -> _Models:
@@ -222,12 +225,27 @@ def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) 
     else:
         path.append(first)
     path += list(q[1:])
+    if not model.path_free(np.asarray(path)):
+        return JointPath(**message, failure=f"motion planning: the path to {request.label} "
+                         "collides when checked at fine resolution")
+    if request.kind == "follow" and not _carried_free(request, plan, models):
+        return JointPath(**message, failure=f"motion planning: the held object collides "
+                         f"while it is carried ({request.label})")
     if request.kind == "move" and request.q_goal is not None:
         home = rrt_connect(model, path[-1], request.q_goal, rng=rng)
         if home is None:
             return JointPath(**message, failure="motion planning: no path home")
         path += list(home[1:])
     return JointPath(**message, waypoints=np.asarray(path))
+
+
+def _carried_free(request, plan: IkPlan, models: _Models) -> bool:
+    """The held object clears the kitchen wherever it is in the air (at the start and the
+    end it stands on something, as meant)."""
+    held = models.get(request.bodies, request.touching, plan.grasp.width)
+    air = [k for k, pose in enumerate(request.poses) if "environment" not in pose.touching]
+    runs = np.split(np.asarray(air), np.flatnonzero(np.diff(air) > 1) + 1) if air else []
+    return all(held.path_free(np.asarray(plan.q)[run]) for run in runs if len(run))
 
 
 class RrtConnectPlanner(LeafSystem):
@@ -251,8 +269,9 @@ class RrtConnectPlanner(LeafSystem):
         self._models, self._seed = models, seed
         self._request = self.DeclareAbstractInputPort("request", AbstractValue.Make(object()))
         self._plan = self.DeclareAbstractInputPort("plan", AbstractValue.Make(IkPlan()))
-        self.DeclareAbstractOutputPort("path", lambda: AbstractValue.Make(JointPath()),
-                                       self._calc)
+        self.DeclareAbstractOutputPort(
+            "path", lambda: AbstractValue.Make(JointPath()), self._calc,
+            prerequisites_of_calc={self._request.ticket(), self._plan.ticket()})
 
     def _calc(self, context, output) -> None:
         request = self._request.Eval(context)

@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import open3d as o3d
 import trimesh
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import Box, Capsule, Cylinder, Sphere
@@ -32,6 +33,9 @@ from dishwash.world.fr3 import FINGER_JOINTS, FR3_JOINTS, add_fr3_and_hand
 ROBOT_MARGIN = 0.025  # m: points this close to the robot's geometry are the robot's
 SMOOTH = 5  # px, as in learning
 MODEL_POINTS = 3000
+OBJECT_CLEARANCE = 0.035  # m of the scene around each object left out of the environment
+# (an object's edge pixels that the segmenter missed would stand beside it as kitchen, just
+# where the fingers go)
 MIN_POINTS = 30  # an object seen with fewer points is not seen
 PRIOR_SLACK = 0.03  # fitness a pose near the prior may give up to a global estimate
 
@@ -143,7 +147,9 @@ def perceive(views: dict[str, tuple[np.ndarray, np.ndarray]], cameras: list[Came
     scene = fuse([(depths[c.name], c.K, c.X_WC, views[c.name][0], None, 2) for c in cameras],
                  workspace, voxel=0.01)
     scene = Cloud(scene.points[~robot_near(scene.points)], scene.colors[~robot_near(scene.points)])
-    environment = environment_model(scene, [c for c in clouds.values() if len(c)])
+    environment = environment_model(flatten_supports(scene),
+                                    [c for c in clouds.values() if len(c)],
+                                    clearance=OBJECT_CLEARANCE)
     poses, missing = {}, {}
     for name, model in models.items():
         cloud = clouds.get(name, Cloud())
@@ -170,6 +176,35 @@ def _pose(model: Cloud, cloud: Cloud, previous, prior) -> PoseEstimate:
     X0 = RigidTransform(R, cloud.points.mean(axis=0) - R.multiply(model.points.mean(axis=0)))
     near = estimate_pose(model, cloud, PoseEstimate(X0, 1.0, 0.0, True))
     return near if near.tracked and near.fitness >= best.fitness - PRIOR_SLACK else best
+
+
+def flatten_supports(cloud: Cloud, planes: int = 6, threshold: float = 0.03,
+                     min_fraction: float = 0.05, seed: int = 0) -> Cloud:
+    """Points on the scene's horizontal supports (the counter, the sink's floor) projected
+    onto their planes (Open3D's RANSAC plane fit: of the `planes` largest planes, each with
+    at least `min_fraction` of the points, those within 10 degrees of level). Depth noise
+    (1.4 cm at 1.2 m) leaves bumps of twice that on a flat counter, and a convex
+    decomposition would hull them into a slab that the fingers reaching round a dish's base
+    run into."""
+    if len(cloud) < 100:
+        return cloud
+    o3d.utility.random.seed(seed)
+    points = cloud.points.copy()
+    free = np.ones(len(points), bool)
+    for _ in range(planes):
+        idx = np.flatnonzero(free)
+        if len(idx) < min_fraction * len(points):
+            break
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[idx]))
+        (a, b, c, d), inliers = pcd.segment_plane(threshold, 3, 500)
+        n = np.array([a, b, c])
+        if len(inliers) < min_fraction * len(points):
+            break
+        sel = idx[np.asarray(inliers)]
+        free[sel] = False
+        if abs(c) / np.linalg.norm(n) >= np.cos(np.radians(10)):  # level: a support
+            points[sel] -= np.outer((points[sel] @ n + d) / (n @ n), n)
+    return Cloud(points, cloud.colors)
 
 
 class ScenePerception(LeafSystem):

@@ -10,7 +10,9 @@ can be out of the arm's reach, or the grasp on a bowl's rim can face away from t
 - small angles about the other axes, on the poses in the air only (those that touch the
   environment at the start or the end stay as they are, so the dish still stands on its
   base), as long as the pose still touches what it touched (the water: the stream still
-  falls on the same spot of the dish, within 2 cm).
+  falls on the same spot of the dish, within 2 cm);
+- less of the demonstration's turn away from the start orientation in the air (the human's
+  wrist flips a bowl 150 degrees to pour; 90 empties it too), with the same contact check.
 
 The first proposal is always the demonstration itself; the rest follow in order of how
 little they change it.
@@ -27,6 +29,7 @@ from pydrake.systems.framework import LeafSystem
 
 TURN_STEPS = 12  # about a symmetry axis: every 30 degrees
 TILTS = np.radians([-10.0, 10.0])  # about the other axes, on the poses in the air
+SCALES = (0.75, 0.6)  # less of the demonstration's turn away from upright, in the air
 
 
 @dataclass(frozen=True)
@@ -47,10 +50,12 @@ class Proposal:
     poses: tuple  # of KeyPose
     turn: float = 0.0  # rad about the symmetry axis
     tilt: tuple = (0.0, 0.0)  # rad about the object's x and y axes, in the air
+    scale: float = 1.0  # of the demonstration's turn away from the start orientation
 
     @property
     def change(self) -> float:
-        return abs(np.arctan2(np.sin(self.turn), np.cos(self.turn))) + sum(map(abs, self.tilt))
+        return (abs(np.arctan2(np.sin(self.turn), np.cos(self.turn))) + sum(map(abs, self.tilt))
+                + 2.0 * (1.0 - self.scale))
 
     def grip(self) -> RigidTransform:
         """X_OO': the frame the grasp is given in, turned about the symmetry axis."""
@@ -65,6 +70,18 @@ def tilted(X_WO: RigidTransform, tilt: tuple, centre_O: np.ndarray) -> RigidTran
     R_tilt = RotationMatrix(RollPitchYaw(tilt[0], tilt[1], 0.0))
     c_W = X_WO.multiply(centre_O)
     R = X_WO.rotation().multiply(R_tilt)
+    return RigidTransform(R, c_W - R.multiply(centre_O))
+
+
+def scaled(X_WO: RigidTransform, R_start: RotationMatrix, scale: float,
+           centre_O: np.ndarray) -> RigidTransform:
+    """X_WO with only `scale` of its rotation away from R_start, about its centre: a pour
+    that tips the dish 150 degrees becomes one of 90 (a dish empties past 75)."""
+    if scale == 1.0:
+        return X_WO
+    delta = X_WO.rotation().multiply(R_start.inverse()).ToAngleAxis()
+    R = RotationMatrix(type(delta)(scale * delta.angle(), delta.axis())).multiply(R_start)
+    c_W = X_WO.multiply(centre_O)
     return RigidTransform(R, c_W - R.multiply(centre_O))
 
 
@@ -91,20 +108,23 @@ def propose(poses: list[KeyPose], symmetry: str, centre_O=(0.0, 0.0, 0.03),
     if symmetry == "z":
         steps = 2 * np.pi * np.arange(1, TURN_STEPS) / TURN_STEPS
         turns += sorted(steps, key=lambda a: abs(np.arctan2(np.sin(a), np.cos(a))))
-    tilts = [(0.0, 0.0)]
+    variants = [((0.0, 0.0), 1.0)]
     if tilt:
-        tilts += [(a, 0.0) for a in TILTS] + [(0.0, a) for a in TILTS]
+        variants += [((a, 0.0), 1.0) for a in TILTS] + [((0.0, a), 1.0) for a in TILTS]
+        variants += [((0.0, 0.0), f) for f in SCALES]
+    R_start = poses[0].X_WO.rotation() if poses else RotationMatrix()
     out = []
-    for angles in tilts:
+    for angles, factor in variants:
         new = []
         for k in poses:
-            in_air = "environment" not in k.touching
-            X = tilted(k.X_WO, angles, centre_O) if in_air else k.X_WO
+            X = k.X_WO
+            if "environment" not in k.touching:  # in the air
+                X = tilted(scaled(X, R_start, factor, centre_O), angles, centre_O)
             if not keeps_contacts(k, X, stream_xy):
                 break
             new.append(KeyPose(k.time, X, k.touching))
         else:
-            out += [Proposal(tuple(new), float(turn), angles) for turn in turns]
+            out += [Proposal(tuple(new), float(turn), angles, factor) for turn in turns]
     return sorted(out, key=lambda p: p.change)
 
 
@@ -129,7 +149,8 @@ class PoseProposer(LeafSystem):
         super().__init__()
         self._request = self.DeclareAbstractInputPort("request", AbstractValue.Make(object()))
         self.DeclareAbstractOutputPort("proposals", lambda: AbstractValue.Make((-1, [])),
-                                       self._calc)
+                                       self._calc, prerequisites_of_calc={
+                                           self._request.ticket()})
 
     def _calc(self, context, output) -> None:
         r = self._request.Eval(context)

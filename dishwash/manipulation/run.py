@@ -145,19 +145,22 @@ def execution_diagram(policy: dict, root: Path, scenario: Scenario, *, segmenter
 
 def run(*, policy, scenario: Scenario, segmenter: str = "color", prompts: dict | None = None,
         seed: int = 0, html: Path | None = None, time_limit: float = TIME_LIMIT,
-        progress=None) -> RunResult:
+        progress=None, work_dir: Path | None = None) -> RunResult:
     """Executes the policy (a directory or its policy.json) in `scenario`. A policy that
     fails validation raises PolicyError; everything that goes wrong while running ends in
-    the result's `failure`."""
+    the result's `failure`. The reconstructed kitchen's meshes go to `work_dir` (kept) or a
+    temporary directory."""
     t0 = time.perf_counter()
     policy_dict, root = load_policy(policy)
     meshcat = None
     if html is not None:
         from pydrake.geometry import Meshcat
         meshcat = Meshcat()
-    with tempfile.TemporaryDirectory(prefix="dishwash-run-") as work:
+    with tempfile.TemporaryDirectory(prefix="dishwash-run-") as temp:
+        work = Path(work_dir) if work_dir is not None else Path(temp)
+        work.mkdir(parents=True, exist_ok=True)
         diagram, systems = execution_diagram(policy_dict, root, scenario, segmenter=segmenter,
-                                             prompts=prompts, seed=seed, work_dir=Path(work),
+                                             prompts=prompts, seed=seed, work_dir=work,
                                              meshcat=meshcat)
         seconds = {"build": time.perf_counter() - t0}
         context = diagram.CreateDefaultContext()

@@ -50,7 +50,10 @@ def poisson_mesh(cloud: Cloud, depth: int = 8, density_quantile: float = 0.02,
         pcd.orient_normals_towards_camera_location(camera_side)
     else:
         pcd.orient_normals_consistent_tangent_plane(15)
-    mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth)
+    # Quiet: Open3D prints its warnings on stdout, where `--json` output goes.
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+            pcd, depth=depth)
     densities = np.asarray(densities)
     mesh.remove_vertices_by_mask(densities < np.quantile(densities, density_quantile))
     box = pcd.get_axis_aligned_bounding_box()
@@ -198,12 +201,28 @@ def environment_model(scene_W: Cloud, objects_W: list[Cloud], clearance: float =
     return Model("environment", remove_outliers(scene), RigidTransform(), static=True)
 
 
+def trim_unsupported(mesh: trimesh.Trimesh, cloud: Cloud, distance: float) -> trimesh.Trimesh:
+    """The mesh without the faces farther than `distance` from every point of the cloud it
+    was reconstructed from: Poisson closes the holes where objects were cut out of a scene
+    with smooth surfaces that are not there."""
+    d, _ = cKDTree(cloud.points).query(mesh.triangles_center, k=1)
+    keep = d <= distance
+    out = mesh.submesh([np.flatnonzero(keep)], append=True)
+    out.remove_unreferenced_vertices()
+    return out
+
+
 def build_meshes(model: Model, out: Path,
-                 environment_parts: Decomposition = ENVIRONMENT_PARTS) -> ModelFiles:
-    """Poisson mesh, CoACD parts and the SDF of one model, written into `out`."""
+                 environment_parts: Decomposition = ENVIRONMENT_PARTS,
+                 trim: float = 0.0) -> ModelFiles:
+    """Poisson mesh, CoACD parts and the SDF of one model, written into `out`; for the
+    environment, with `trim` > 0, the faces farther than that from its cloud removed
+    first."""
     if model.static:
         mesh = poisson_mesh(model.cloud, depth=8, normal_radius=0.03,
                             camera_side=np.array([0.0, 0.0, 3.0]))
+        if trim > 0:
+            mesh = trim_unsupported(mesh, model.cloud, trim)
         return write_model(model.name, mesh, convex_parts(mesh, environment_parts), out,
                            static=True)
     mesh = poisson_mesh(model.cloud, depth=7, normal_radius=0.01)

@@ -1,0 +1,183 @@
+"""The PolicyExecutor's parts: carrying the demonstrated trajectory into a new scene, push
+directions, the IK and path steps on a small scene, and the state machine's clear failure
+when an object is missing."""
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.framework import DiagramBuilder
+
+from dishwash.manipulation.execution import (
+    PlanRequest,
+    PolicyExecutor,
+    Progress,
+    _symmetric_match,
+    object_trajectory,
+    push_direction,
+)
+from dishwash.manipulation.grasps import grasps_at
+from dishwash.manipulation.messages import MeshBody, TimedTrajectory
+from dishwash.manipulation.motion import _Models, plan_ik, plan_path
+from dishwash.manipulation.perception import SceneObservation
+from dishwash.manipulation.proposals import KeyPose, propose
+from dishwash.vision.fusion import Cloud
+from dishwash.vision.models import Model
+from dishwash.world.fr3 import Q_READY
+
+
+def _m(X: RigidTransform) -> list:
+    return X.GetAsMatrix4().tolist()
+
+
+OUTLET_DEMO = RigidTransform([0.35, 0.0, 1.19])
+
+
+def _maintain() -> dict:
+    """Picked at A, rinsed under the outlet, set down at C (in the world)."""
+    A = RigidTransform([0.2, -0.4, 0.9])
+    lift = RigidTransform([0.2, -0.4, 1.0])
+    under = RigidTransform([0.35, 0.03, 0.98])
+    C = RigidTransform([0.33, 0.5, 0.9])
+    return {"type": "maintain_contact", "object": "bowl", "start": 1.0, "end": 5.0,
+            "parameters": {
+                "X_WO_start": _m(A), "X_WO_end": _m(C),
+                "contact_set_start": ["environment", "hand"],
+                "events": [
+                    {"time": 1.5, "with": "environment", "contact": False,
+                     "reference": "environment", "X_WO": _m(lift), "X_RO": _m(lift)},
+                    {"time": 2.0, "with": "water", "contact": True, "reference": "water",
+                     "X_WO": _m(under), "X_RO": _m(OUTLET_DEMO.inverse().multiply(under))},
+                    {"time": 3.0, "with": "water", "contact": False, "reference": "water",
+                     "X_WO": _m(under), "X_RO": _m(OUTLET_DEMO.inverse().multiply(under))},
+                    {"time": 4.5, "with": "environment", "contact": True,
+                     "reference": "environment", "X_WO": _m(C), "X_RO": _m(C)}],
+                "waypoints": [{"time": t, "X_WO": _m(X)} for t, X in
+                              [(1.0, A), (1.5, lift), (2.0, under), (3.0, under), (5.0, C)]]}}
+
+
+def test_the_trajectory_follows_the_references_of_the_new_scene():
+    start_now = RigidTransform([0.25, -0.38, 0.9])
+    outlet_now = RigidTransform([0.37, 0.05, 1.19])
+    refs_now = {"environment": RigidTransform(), "water": outlet_now, "outlet": outlet_now}
+    refs_demo = {"environment": RigidTransform(), "water": OUTLET_DEMO, "outlet": OUTLET_DEMO}
+    poses = object_trajectory(_maintain(), start_now, refs_now, refs_demo, "none")
+    assert [k.time for k in poses] == [1.0, 1.5, 2.0, 3.0, 5.0]
+    # where the object is now, first
+    np.testing.assert_allclose(poses[0].X_WO.translation(), start_now.translation())
+    # under the stream: moved with the outlet
+    shift = outlet_now.translation() - OUTLET_DEMO.translation()
+    for k in poses[2:4]:
+        np.testing.assert_allclose(k.X_WO.translation(), np.array([0.35, 0.03, 0.98]) + shift,
+                                   atol=1e-9)
+        assert "water" in k.touching
+    # set down where the demonstration set it (its reference is the world)
+    np.testing.assert_allclose(poses[-1].X_WO.translation(), [0.33, 0.5, 0.9], atol=1e-9)
+    assert poses[-1].touching == ("environment",) and poses[0].touching == ("environment",)
+    assert poses[1].touching == ("environment",)  # the instant it lifts off
+
+
+def test_a_symmetric_object_is_turned_to_the_demonstrations_angle():
+    X_demo = RigidTransform(RotationMatrix.MakeZRotation(0.3), [0, 0, 0.9])
+    X_now = RigidTransform(RotationMatrix.MakeZRotation(2.0), [0.1, 0, 0.9])
+    X = _symmetric_match(X_now, X_demo)
+    np.testing.assert_allclose(X.rotation().matrix(), X_demo.rotation().matrix(), atol=1e-9)
+    np.testing.assert_allclose(X.translation(), X_now.translation())
+
+
+def test_push_direction_is_where_the_contact_moved():
+    def lever(angle):  # tips forward (-x) about y through the origin
+        return RigidTransform(RotationMatrix.MakeYRotation(-angle), [0.5, 0, 1.0])
+
+    maintain = {"parameters": {"X_WO_start": _m(lever(0)), "X_WO_end": _m(lever(0.6)),
+                               "waypoints": [{"time": t, "X_WO": _m(lever(a))} for t, a in
+                                             [(0, 0.0), (0.5, 0.3), (1.0, 0.6)]]}}
+    d = push_direction(maintain, [0.0, 0.0, 0.08])
+    assert d[0] < -0.9 and abs(d[1]) < 1e-9
+
+
+@pytest.fixture(scope="module")
+def box_scene(tmp_path_factory):
+    """A 5 cm cube on a small table 45 cm in front of the robot."""
+    root = tmp_path_factory.mktemp("scene")
+    cube = trimesh.creation.box([0.05, 0.05, 0.05])
+    cube.apply_translation([0, 0, 0.025])
+    cube.export(root / "cube.obj")
+    table = trimesh.creation.box([0.3, 0.3, 0.05])
+    table.apply_translation([0.45, 0.0, 0.2])
+    table.export(root / "table.obj")
+    X_WO = RigidTransform([0.45, 0.0, 0.225])
+    return root, cube, X_WO
+
+
+def test_ik_reaches_a_grasp_and_reports_an_unreachable_one(box_scene):
+    root, cube, X_WO = box_scene
+    models = _Models(RigidTransform())
+    grasps = tuple(grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[:4])
+    assert grasps
+    bodies = (MeshBody("table", (str(root / "table.obj"),)),
+              MeshBody("cube", (str(root / "cube.obj"),), X_WO))
+    poses = (KeyPose(0.0, X_WO, ("environment",)),)
+    request = PlanRequest(step=1, kind="reach", q_start=Q_READY, bodies=bodies,
+                          touching=("cube",), poses=poses, grasps=grasps, label="reach")
+    rng = np.random.default_rng(0)
+    plan = plan_ik(request, propose(list(poses), "none"), models, rng)
+    assert plan.failure is None and plan.q.shape == (3, 7)
+    path = plan_path(request, plan, models, rng)
+    assert path.failure is None
+    np.testing.assert_allclose(path.waypoints[0], Q_READY)
+    np.testing.assert_allclose(path.waypoints[-1], plan.q[-1])
+
+    far = RigidTransform([2.0, 0.0, 0.225])
+    poses = (KeyPose(0.0, far, ("environment",)),)
+    bad = PlanRequest(step=2, kind="reach", q_start=Q_READY, bodies=bodies[:1],
+                      poses=poses, grasps=grasps, label="reach the cube")
+    plan = plan_ik(bad, propose(list(poses), "none"), models, rng)
+    assert plan.q is None and plan.failure.startswith("motion planning")
+    assert plan_path(bad, plan, models, rng).failure == plan.failure
+
+
+def _tiny_policy(tmp_path) -> tuple[dict, object]:
+    mesh = trimesh.creation.box([0.05, 0.05, 0.05])
+    for name in ("bowl", "outlet"):
+        mesh.export(tmp_path / f"{name}.obj")
+    model = {"sdf": "bowl.obj", "visual": "bowl.obj", "parts": ["bowl.obj"]}
+    policy = {"objects": {"bowl": {"prompt": "a blue bowl", "model": model, "symmetry": "z",
+                                   "X_WO_model": _m(RigidTransform())},
+                          "outlet": {"prompt": "the green outlet", "model": model,
+                                     "symmetry": "none", "X_WO_model": _m(OUTLET_DEMO)}},
+              "primitives": [{"type": "make_contact", "object": "bowl", "start": 0.0,
+                              "end": 1.0, "parameters": {
+                                  "X_WO_start": _m(RigidTransform()),
+                                  "contact_locations_O": [[0.025, 0, 0.03]]}}]}
+    (tmp_path / "policy.json").write_text(json.dumps(policy))
+    return policy, tmp_path
+
+
+def test_a_missing_object_ends_the_run_with_a_pose_estimation_failure(tmp_path):
+    policy, root = _tiny_policy(tmp_path)
+    builder = DiagramBuilder()
+    executor = builder.AddSystem(PolicyExecutor(policy, root, q_home=Q_READY,
+                                                work_dir=tmp_path / "work"))
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    ex = executor.GetMyContextFromRoot(context)
+    env = Model("environment", Cloud(np.random.default_rng(0).uniform(-1, 1, (200, 3)),
+                                     np.full((200, 3), 0.5)), static=True)
+    scene = SceneObservation(0.0, {}, {}, env, {"bowl": "'a blue bowl' not seen (0 points)",
+                                                "outlet": "'the green outlet' not seen"})
+    executor.GetInputPort("scene").FixValue(ex, scene)
+    executor.GetInputPort("plan").FixValue(ex, None)
+    executor.GetInputPort("trajectory").FixValue(ex, TimedTrajectory())
+    executor.GetInputPort("fr3.position_measured").FixValue(ex, Q_READY)
+    executor.GetInputPort("hand.state_measured").FixValue(ex, [0.08, 0.0])
+    from pydrake.systems.analysis import Simulator
+    simulator = Simulator(diagram, context)
+    simulator.AdvanceTo(0.1)
+    status: Progress = executor.GetOutputPort("status").Eval(ex)
+    assert status.phase == "failed"
+    assert status.failure.kind == "pose_estimation"
+    assert "a blue bowl" in status.failure.message and status.failure.step == \
+        "make_contact bowl"
