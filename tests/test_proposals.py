@@ -9,6 +9,7 @@ from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
 from dishwash.manipulation.execution import PlanRequest
 from dishwash.manipulation.proposals import (
+    DROPS,
     SCALES,
     TILTS,
     TURN_STEPS,
@@ -99,7 +100,7 @@ def test_full_turn_of_grips_about_the_symmetry_axis(proposals):
     symmetry, _, out = proposals
     by_tilt = {}
     for p in out:
-        by_tilt.setdefault((*np.round(p.tilt, 9), p.scale), []).append(p)
+        by_tilt.setdefault((*np.round(p.tilt, 9), p.scale, p.drop), []).append(p)
     for same_tilt in by_tilt.values():
         turns = sorted(round(np.degrees(p.turn)) % 360 for p in same_tilt)
         assert turns == (list(range(0, 360, 360 // TURN_STEPS)) if symmetry == "z" else [0])
@@ -117,10 +118,12 @@ def test_tilts_only_when_allowed(demo, proposals):
     if tilt:  # about a point in the stream, 10 degrees keep the dish in it
         assert tilts == {(0.0, 0.0), (-10.0, 0.0), (10.0, 0.0), (0.0, -10.0), (0.0, 10.0)}
         assert len(out) == (TURN_STEPS if symmetry == "z" else 1) * (
-            1 + 2 * len(TILTS) + len(SCALES))
+            1 + 2 * len(TILTS) + len(SCALES) + len(DROPS))
+        assert {p.drop for p in out} == {0.0, *DROPS}
         assert {p.scale for p in out} == {1.0, *SCALES}
         return
     assert tilts == {(0.0, 0.0)} and {p.scale for p in out} == {1.0}
+    assert {p.drop for p in out} == {0.0}
     assert len(out) == (TURN_STEPS if symmetry == "z" else 1)
     for p in out:
         _same_poses(demo, p.poses)
@@ -143,6 +146,8 @@ def test_every_proposal_keeps_the_contacts_and_timing(demo, proposals):
 def test_tilts_turn_the_dish_about_its_middle(demo, proposals):
     _, _, out = proposals
     for p in out:
+        if p.drop:
+            continue
         for k, q in zip(demo, p.poses, strict=True):
             np.testing.assert_allclose(q.X_WO.multiply(CENTRE_O), k.X_WO.multiply(CENTRE_O),
                                        atol=1e-9)
@@ -193,11 +198,11 @@ def test_tilts_that_move_the_stream_off_the_spot_are_dropped(demo):
     high = np.array([0.0, 0.0, 0.25])
     out = propose(demo, "z", centre_O=high, stream_xy=tuple(STREAM_XY))
     every = propose(demo, "z", centre_O=high, stream_xy=None)
-    assert len(every) == TURN_STEPS * (1 + 2 * len(TILTS) + len(SCALES))
+    assert len(every) == TURN_STEPS * (1 + 2 * len(TILTS) + len(SCALES) + len(DROPS))
     assert TURN_STEPS <= len(out) < len(every)
     _same_poses(demo, out[0].poses)
     assert out[0].turn == 0.0 and not any(out[0].tilt)
-    assert sum(not any(p.tilt) and p.scale == 1.0 for p in out) == TURN_STEPS
+    assert sum(not any(p.tilt) and p.scale == 1.0 and not p.drop for p in out) == TURN_STEPS
 
 
 def _request(poses, symmetry="z", tilt=True, step=4) -> PlanRequest:
@@ -214,9 +219,11 @@ def test_pose_proposer_system(demo, symmetry, tilt):
     step, out = proposer.GetOutputPort("proposals").Eval(context)
     assert step == 4
     expected = propose(demo, symmetry, stream_xy=tuple(STREAM_XY), tilt=tilt)
-    assert len(out) == len(expected) == (12 * (5 + len(SCALES)) if symmetry == "z" else 1)
+    assert len(out) == len(expected) == (
+        12 * (5 + len(SCALES) + len(DROPS)) if symmetry == "z" else 1)
     for a, b in zip(out, expected, strict=True):
-        assert (a.turn, tuple(a.tilt), a.scale) == (b.turn, tuple(b.tilt), b.scale)
+        assert (a.turn, tuple(a.tilt), a.scale, a.drop) == (b.turn, tuple(b.tilt), b.scale,
+                                                            b.drop)
         _same_poses(b.poses, a.poses)
     _same_poses(demo, out[0].poses)
 
@@ -226,3 +233,15 @@ def test_pose_proposer_without_poses():
     context = proposer.CreateDefaultContext()
     proposer.GetInputPort("request").FixValue(context, _request((), step=2))
     assert proposer.GetOutputPort("proposals").Eval(context) == (2, [])
+
+
+def test_dropped_proposals_lower_the_dish_under_the_stream_only(demo, proposals):
+    _, _, out = proposals
+    wet = [k.time for k in demo if "water" in k.touching]
+    for p in out:
+        if not p.drop or any(p.tilt) or p.scale != 1.0:
+            continue
+        for k, q in zip(demo, p.poses, strict=True):
+            dz = k.X_WO.translation()[2] - q.X_WO.translation()[2]
+            lowered = "environment" not in k.touching and wet[0] <= k.time <= wet[-1]
+            assert dz == pytest.approx(p.drop if lowered else 0.0, abs=1e-12)

@@ -22,14 +22,15 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
 from dishwash.manipulation.grasps import Grasp
-from dishwash.manipulation.planning import rrt_connect, solve_ik, solve_ik_path
+from dishwash.manipulation.planning import rrt_connect, solve_ik_path
 from dishwash.manipulation.planning_model import build_planning_model
 from dishwash.manipulation.retiming import JointPath
 
 logger = logging.getLogger(__name__)
 
 FEASIBILITY_POSES = 6  # key poses of the maintained contact checked while choosing a grasp
-MAX_TRIES = 24  # (proposal, grasp) pairs tried for one reach
+MAX_TRIES = 60  # (proposal, grasp) pairs tried for one reach
+GRASPS_PER_PROPOSAL = 4  # the best grasps tried with each proposal
 PADDING = 0.003  # m kept between the robot and the reconstructed kitchen
 
 
@@ -56,12 +57,23 @@ class _Models:
         key = (tuple((b.name, b.parent, tuple(np.round(b.X_PB.GetAsMatrix4(), 6).ravel()))
                      for b in bodies), tuple(touching), round(opening, 4))
         if key not in self._memo:
-            if len(self._memo) > 8:
+            if len(self._memo) > 32:
                 self._memo.clear()
             self._memo[key] = build_planning_model(
                 X_WBase=self._X_WBase, bodies=bodies, opening=opening, touching=touching,
                 padding=PADDING)
         return self._memo[key]
+
+
+def _solve_path(models: _Models, model, poses: list, q_seed, rng, **kw):
+    """IK along `poses` on the robot alone first (fast, and it converges where the
+    distance constraints to a hundred convex parts often do not), kept if every answer is
+    clear of the kitchen in `model`; otherwise IK with the distance constraints."""
+    kinematic = models.get((), (), model.opening)
+    r = solve_ik_path(kinematic, poses, q_seed, rng=rng, **kw)
+    if r.success and all(model.config_free(q) for q in r.q):
+        return r
+    return solve_ik_path(model, poses, q_seed, rng=rng, **kw)
 
 
 def _without_held(bodies: tuple) -> tuple:
@@ -89,7 +101,7 @@ def plan_ik(request, proposals: list, models: _Models, rng: np.random.Generator)
                                            - request.retreat * X.rotation().col(2)))
         if not goals:
             return IkPlan(step, np.asarray([request.q_start]))
-        r = solve_ik_path(model, goals, request.q_start, rng=rng, min_distance=0.0)
+        r = _solve_path(models, model, goals, request.q_start, rng, min_distance=0.0)
         if not r.success:
             return IkPlan(step, failure=f"motion planning: IK for the retreat ({r.reason})")
         return IkPlan(step, np.asarray(r.q))
@@ -106,25 +118,29 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
     reasons = []
     for proposal in proposals:
         X_WO = proposal.poses[0].X_WO
-        for grasp in request.grasps:
+        for grasp in request.grasps[:GRASPS_PER_PROPOSAL]:
             if tried >= MAX_TRIES:
                 break
             tried += 1
             reach_model = models.get(request.bodies, request.touching, grasp.opening)
             X_OG = proposal.grip().multiply(grasp.X_OG)
             X_WG = X_WO.multiply(X_OG)
-            r = solve_ik_path(reach_model, grasp.approach(X_WG), request.q_start, rng=rng,
-                              starts=4)
+            # The grasp first (the hardest pose, near the support), then back out along
+            # the approach, each seeded from the last: the path in is that, reversed.
+            r = _solve_path(models, reach_model, grasp.approach(X_WG)[::-1], request.q_start,
+                            rng, starts=6)
             if not r.success:
-                reasons.append(r.reason)
+                reasons.append(f"{r.reason} at approach pose {r.failed_index}")
                 continue
+            r = replace(r, q=np.asarray(r.q)[::-1])
             follow = [k.X_WO.multiply(X_OG) for k in proposal.poses[1:]]
             if follow:
                 carry = models.get(_without_held(request.bodies), request.touching,
                                    max(grasp.width, 0.0))
                 bad = next(((k, f) for k, X in enumerate(_subsample(follow, FEASIBILITY_POSES))
-                            if not (f := solve_ik(carry, X, r.q[-1], rng=rng, starts=3,
-                                                  min_distance=0.0)).success), None)
+                            if not (f := _solve_path(models, carry, [X], r.q[-1], rng,
+                                                     starts=3, min_distance=0.0)).success),
+                           None)
                 if bad is not None:
                     reasons.append(f"carrying: key pose {bad[0]}: {bad[1].reason}")
                     continue
@@ -145,8 +161,8 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
     for n, proposal in enumerate(proposals[:MAX_TRIES]):
         poses = [k.X_WO.multiply(proposal.grip()).multiply(grasp.X_OG)
                  for k in proposal.poses]
-        r = solve_ik_path(model, poses, request.q_start, rng=rng, starts=1, max_jump=1.0,
-                          min_distance=0.0)
+        r = _solve_path(models, model, poses, request.q_start, rng, starts=1, max_jump=1.0,
+                        min_distance=0.0)
         if r.success:
             return IkPlan(request.step, np.asarray(r.q), grasp, tried=n + 1)
         reasons.append(f"{r.reason} at key pose {r.failed_index}")

@@ -178,32 +178,44 @@ def _pose(model: Cloud, cloud: Cloud, previous, prior) -> PoseEstimate:
     return near if near.tracked and near.fitness >= best.fitness - PRIOR_SLACK else best
 
 
-def flatten_supports(cloud: Cloud, planes: int = 6, threshold: float = 0.03,
-                     min_fraction: float = 0.05, seed: int = 0) -> Cloud:
+def flatten_supports(cloud: Cloud, threshold: float = 0.03, bin_size: float = 0.005,
+                     min_fraction: float = 0.03) -> Cloud:
     """Points on the scene's horizontal supports (the counter, the sink's floor) projected
-    onto their planes (Open3D's RANSAC plane fit: of the `planes` largest planes, each with
-    at least `min_fraction` of the points, those within 10 degrees of level). Depth noise
-    (1.4 cm at 1.2 m) leaves bumps of twice that on a flat counter, and a convex
-    decomposition would hull them into a slab that the fingers reaching round a dish's base
-    run into."""
+    onto their planes. Depth noise (1.4 cm at 1.2 m) leaves bumps of twice that on a flat
+    counter, and a convex decomposition would hull them into a slab that the fingers
+    reaching round a dish's base run into. A support is a peak in the heights of the points
+    whose normals (Open3D) point up; its plane is the least-squares fit of the level points
+    within `threshold` of it, and every point within `threshold` of the plane whose normal
+    is not far from level moves onto it. Deterministic: no random sampling."""
     if len(cloud) < 100:
         return cloud
-    o3d.utility.random.seed(seed)
+    pcd = cloud.to_open3d()
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.03, max_nn=30))
+    up = np.abs(np.asarray(pcd.normals)[:, 2])
     points = cloud.points.copy()
-    free = np.ones(len(points), bool)
-    for _ in range(planes):
-        idx = np.flatnonzero(free)
-        if len(idx) < min_fraction * len(points):
+    level = up > np.cos(np.radians(20))
+    z = points[level, 2]
+    if not len(z):
+        return cloud
+    edges = np.arange(z.min(), z.max() + 2 * bin_size, bin_size)
+    counts, _ = np.histogram(z, edges)
+    window = int(round(threshold / bin_size))
+    done = np.zeros(len(points), bool)
+    for k in np.argsort(-counts):
+        if counts[max(0, k - window):k + window + 1].sum() < min_fraction * len(points):
             break
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[idx]))
-        (a, b, c, d), inliers = pcd.segment_plane(threshold, 3, 500)
-        n = np.array([a, b, c])
-        if len(inliers) < min_fraction * len(points):
-            break
-        sel = idx[np.asarray(inliers)]
-        free[sel] = False
-        if abs(c) / np.linalg.norm(n) >= np.cos(np.radians(10)):  # level: a support
-            points[sel] -= np.outer((points[sel] @ n + d) / (n @ n), n)
+        h = 0.5 * (edges[k] + edges[k + 1])
+        near = level & ~done & (np.abs(points[:, 2] - h) < threshold)
+        if near.sum() < min_fraction * len(points):
+            continue
+        centre = points[near].mean(axis=0)
+        n = np.linalg.svd(points[near] - centre, full_matrices=False)[2][-1]
+        if abs(n[2]) < np.cos(np.radians(10)):
+            continue
+        dist = (points - centre) @ n
+        snap = ~done & (np.abs(dist) < threshold) & (up > np.cos(np.radians(45)))
+        points[snap] -= np.outer(dist[snap], n)
+        done |= snap
     return Cloud(points, cloud.colors)
 
 

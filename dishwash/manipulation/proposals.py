@@ -12,7 +12,10 @@ can be out of the arm's reach, or the grasp on a bowl's rim can face away from t
   base), as long as the pose still touches what it touched (the water: the stream still
   falls on the same spot of the dish, within 2 cm);
 - less of the demonstration's turn away from the start orientation in the air (the human's
-  wrist flips a bowl 150 degrees to pour; 90 empties it too), with the same contact check.
+  wrist flips a bowl 150 degrees to pour; 90 empties it too), with the same contact check;
+- lower under the stream, while the object is in the water: the water still falls on the
+  same spot (a hand holding a bowl's rim 17 cm under the outlet, where the human's did,
+  meets the spout).
 
 The first proposal is always the demonstration itself; the rest follow in order of how
 little they change it.
@@ -30,6 +33,7 @@ from pydrake.systems.framework import LeafSystem
 TURN_STEPS = 12  # about a symmetry axis: every 30 degrees
 TILTS = np.radians([-10.0, 10.0])  # about the other axes, on the poses in the air
 SCALES = (0.75, 0.6)  # less of the demonstration's turn away from upright, in the air
+DROPS = (0.06, 0.12)  # m lower under the stream (the water still falls on the same spot)
 
 
 @dataclass(frozen=True)
@@ -51,11 +55,12 @@ class Proposal:
     turn: float = 0.0  # rad about the symmetry axis
     tilt: tuple = (0.0, 0.0)  # rad about the object's x and y axes, in the air
     scale: float = 1.0  # of the demonstration's turn away from the start orientation
+    drop: float = 0.0  # m lower while the object is in the water
 
     @property
     def change(self) -> float:
         return (abs(np.arctan2(np.sin(self.turn), np.cos(self.turn))) + sum(map(abs, self.tilt))
-                + 2.0 * (1.0 - self.scale))
+                + 2.0 * (1.0 - self.scale) + 3.0 * self.drop)
 
     def grip(self) -> RigidTransform:
         """X_OO': the frame the grasp is given in, turned about the symmetry axis."""
@@ -108,23 +113,29 @@ def propose(poses: list[KeyPose], symmetry: str, centre_O=(0.0, 0.0, 0.03),
     if symmetry == "z":
         steps = 2 * np.pi * np.arange(1, TURN_STEPS) / TURN_STEPS
         turns += sorted(steps, key=lambda a: abs(np.arctan2(np.sin(a), np.cos(a))))
-    variants = [((0.0, 0.0), 1.0)]
+    variants = [((0.0, 0.0), 1.0, 0.0)]
     if tilt:
-        variants += [((a, 0.0), 1.0) for a in TILTS] + [((0.0, a), 1.0) for a in TILTS]
-        variants += [((0.0, 0.0), f) for f in SCALES]
+        variants += [((a, 0.0), 1.0, 0.0) for a in TILTS] + [((0.0, a), 1.0, 0.0)
+                                                              for a in TILTS]
+        variants += [((0.0, 0.0), f, 0.0) for f in SCALES]
+    wet = [k.time for k in poses if "water" in k.touching]
+    if tilt and wet:
+        variants += [((0.0, 0.0), 1.0, h) for h in DROPS]
     R_start = poses[0].X_WO.rotation() if poses else RotationMatrix()
     out = []
-    for angles, factor in variants:
+    for angles, factor, drop in variants:
         new = []
         for k in poses:
             X = k.X_WO
             if "environment" not in k.touching:  # in the air
                 X = tilted(scaled(X, R_start, factor, centre_O), angles, centre_O)
+                if drop and wet[0] <= k.time <= wet[-1]:
+                    X = RigidTransform(X.rotation(), X.translation() - [0.0, 0.0, drop])
             if not keeps_contacts(k, X, stream_xy):
                 break
             new.append(KeyPose(k.time, X, k.touching))
         else:
-            out += [Proposal(tuple(new), float(turn), angles, factor) for turn in turns]
+            out += [Proposal(tuple(new), float(turn), angles, factor, drop) for turn in turns]
     return sorted(out, key=lambda p: p.change)
 
 
