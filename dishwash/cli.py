@@ -61,15 +61,16 @@ class Progress:
         self._on = force or sys.stderr.isatty()
         self._last = -1.0
 
-    def __call__(self, done: int, total: int) -> None:
+    def __call__(self, done: float, total: float, note: str = "") -> None:
         now = time.perf_counter()
         if not self._on or (now - self._last < 0.5 and done < total):
             return
         self._last = now
         rate = done / max(now - self._start, 1e-9)
-        bar = "#" * int(30 * done / total)
+        bar = "#" * int(30 * done / max(total, 1e-9))
         end = "\n" if done >= total else ""
-        print(f"\r{self._label} [{bar:<30}] {done}/{total} ({rate:.1f}/s)", end=end,
+        note = f" {note:<36.36}" if note else ""
+        print(f"\r{self._label} [{bar:<30}] {done:g}/{total:g} ({rate:.1f}/s){note}", end=end,
               file=sys.stderr, flush=True)
 
 
@@ -128,7 +129,47 @@ def _score_learning(args) -> dict:
     return score_learning(policy_path=args.policy, recording=args.recording, plot=plot)
 
 
+def prompt_arg(text: str) -> tuple[str, str]:
+    """--prompt NAME=TEXT -> (NAME, TEXT)."""
+    name, sep, prompt = text.partition("=")
+    if not sep or not name.strip() or not prompt.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=TEXT, e.g. bowl='a pink bowl'")
+    return name.strip(), prompt.strip()
+
+
+def _run(args) -> dict:
+    from dishwash.trial import run_trial
+
+    return run_trial(policy=args.policy, scenario=args.scenario, dishes=args.dishes,
+                     seed=args.seed, segmenter=args.segmenter, prompts=dict(args.prompt),
+                     cameras=args.cameras, width=args.width, height=args.height,
+                     html=Path(args.html) if args.html else None, time_limit=args.time_limit,
+                     progress=Progress("simulating", args.progress))
+
+
+def _wash(args) -> dict:
+    from dishwash.wash import wash
+
+    return wash(out=Path(args.out), cache=Path(args.cache) if args.cache else None,
+                seed=args.seed, quick=args.quick,
+                progress=lambda label: Progress(label, args.progress))
+
+
+def _run_summary(result: dict) -> str:
+    success = " ".join(f"{k} {int(v)}" for k, v in result["success"].items())
+    f = result["failure"]
+    failure = "no failure" if f is None else f"failed: {f['kind']} at {f['step']}: {f['message']}"
+    return (f"{success}; {failure}; {result['sim_time']:.1f} s simulated, "
+            f"{result['limit_violations']} limit violations, "
+            f"{len(result['kitchen_collisions'])} kitchen collisions")
+
+
 def _summary(command: str, result: dict) -> str:
+    if command == "run":
+        return _run_summary(result)
+    if command == "wash":
+        stages = ", ".join(f"{k} {v:.0f} s" for k, v in result["seconds"].items())
+        return f"wrote {result['out']}/: {_run_summary(result['run'])}\ntime: {stages}"
     if command == "scene":
         return f"wrote {result['out']}: {len(result['cameras'])} views of the {result['kitchen']}"
     if command == "demo":
@@ -230,6 +271,62 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", default=None, help="contact timeline PNG (default: in the policy)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_score_learning)
+    from dishwash.trial import JITTER_LEVER, JITTER_XY, JITTER_YAW_DEG
+
+    p = sub.add_parser(
+        "run", help="execute a learned policy once in a scenario and score it",
+        description="Execute a learned policy once in a simulated scenario and report the "
+        "paper's Table I checks (F-On, F-Off, Pick, Place, Rinse, All). Each policy object "
+        "that is one of the scene's dish placements is prompted with that dish's own prompt "
+        "(e.g. bowl='a pink bowl') unless --prompt says otherwise. Seed variation: with "
+        f"--seed S other than 0, each dish moves by up to +-{JITTER_XY * 100:g} cm in x and "
+        f"y and turns by up to +-{JITTER_YAW_DEG:g} deg, and the faucet lever starts up to "
+        f"+-{JITTER_LEVER:g} rad from the scenario's angle (seeded by S; the dish stays on "
+        "the counter, clear of the sink and the rack), so seeds 1..10 are ten different "
+        "scenes. Exit status 0 when the trial ran, whatever its outcome; 2 for a bad "
+        "policy, scenario or argument.")
+    p.add_argument("policy", help="the policy directory (or its policy.json)")
+    p.add_argument("--scenario", default="lab", help="lab, home or a scenario YAML file")
+    p.add_argument("--dishes", choices=["seen", "unseen"], default=None,
+                   help="swap each dish for the first seen / unseen one of its kind, at the "
+                   "same place (default: the scenario's own)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="the scenario's random_seed and the run's; S != 0 also varies the "
+                   "scene (above)")
+    p.add_argument("--segmenter", choices=["color", "label", "gsam"], default="color")
+    p.add_argument("--prompt", type=prompt_arg, action="append", default=[],
+                   metavar="NAME=TEXT", help="the prompt for the policy's object NAME "
+                   "(repeatable), e.g. --prompt bowl='a red bowl'")
+    p.add_argument("--cameras", type=int, default=None, help="default: the scenario's")
+    p.add_argument("--width", type=int, default=None, help="default: the scenario's")
+    p.add_argument("--height", type=int, default=None, help="default: the scenario's")
+    p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                   help="simulated seconds before the run is stopped (default 240)")
+    p.add_argument("--html", default=None, help="write a Meshcat replay of the run here")
+    p.add_argument("--progress", action="store_true", help="a progress bar even when piped")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_run)
+    p = sub.add_parser(
+        "wash", help="the whole method: demonstrate, learn, wash an unseen bowl at home",
+        description="Synthesize the lab's wash_bowl demonstration (8 cameras, 320x240, "
+        "15 fps, realistic noise), learn a policy from it, run it once in the home kitchen "
+        "with the unseen pink bowl, and write the report folder: report.json, success.md "
+        "(this run beside the paper's Table I), timeline.png (the learned contacts over "
+        "the true ones), replay.html (Meshcat). The demonstration and the policy are "
+        "cached, keyed by their parameters, so a second run only runs the robot.")
+    p.add_argument("--out", default="wash-report",
+                   help="the report folder (replaced if it holds an earlier report)")
+    p.add_argument("--cache", default=None,
+                   help="where the demonstration and the policy are kept (default: "
+                   "$DISHWASH_CACHE, else ~/.cache/dishwash)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="the run's seed; S != 0 varies the home scene as `run --seed` does")
+    p.add_argument("--quick", action="store_true",
+                   help="a small configuration for tests: 4 cameras, 320x240, 5 fps, 5 s "
+                   "of simulated time")
+    p.add_argument("--progress", action="store_true", help="progress bars even when piped")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_wash)
     p = sub.add_parser("diagrams", help="write GraphViz renders of the Diagrams")
     from dishwash.diagrams import DIAGRAMS_DIR
 
@@ -262,6 +359,8 @@ def main(argv: list[str] | None = None) -> int:
         result = args.func(args)
     except (ValueError, FileExistsError) as e:  # bad input: a clear message, no traceback
         print(f"dishwash {args.command}: error: {e}", file=sys.stderr)
+        if args.json and getattr(e, "result", None) is not None:  # run: a result all the same
+            print(json.dumps(e.result))
         return 2
     if args.json:
         print(json.dumps(result))

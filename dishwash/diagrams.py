@@ -5,7 +5,11 @@ from __future__ import annotations
 import logging
 import shutil
 import subprocess
+import tempfile
 from pathlib import Path
+
+import numpy as np
+import trimesh
 
 from dishwash.config import load_scenario
 from dishwash.learning.pipeline import learning_diagram
@@ -33,6 +37,30 @@ def _learning(station) -> object:
     return diagram
 
 
+def _execution() -> object:
+    """The execution Diagram on the lab with two small cameras, around a stand-in policy: a
+    5 cm cube for each object's model and one primitive (the systems and their ports do not
+    depend on the models, and nothing is simulated)."""
+    from dishwash.manipulation.run import execution_diagram
+
+    eye = np.eye(4).tolist()
+    model = {"sdf": "cube.sdf", "visual": "cube.obj", "parts": []}
+    prompts = {"bowl": "a blue bowl", "lever": LEVER_PROMPT, "outlet": OUTLET_PROMPT}
+    policy = {
+        "task": "wash_bowl",
+        "objects": {o: {"prompt": p, "model": model, "symmetry": "none", "X_WO_model": eye}
+                    for o, p in prompts.items()},
+        "environment": model,
+        "primitives": [{"type": "make_contact", "object": "lever", "start": 0.0, "end": 1.0,
+                        "parameters": {"X_WO_start": eye}}],
+    }
+    scenario = load_scenario("lab", "{cameras: {count: 2, width: 160, height: 120}}")
+    with tempfile.TemporaryDirectory(prefix="dishwash-diagram-") as tmp:
+        trimesh.creation.box((0.05, 0.05, 0.05)).export(Path(tmp) / "cube.obj")
+        diagram, _ = execution_diagram(policy, Path(tmp), scenario, work_dir=Path(tmp))
+    return diagram
+
+
 def write_diagrams(out_dir: Path = DIAGRAMS_DIR) -> list[Path]:
     """Writes `<name>.dot` for each top-level Diagram (and `<name>.svg` where GraphViz's `dot`
     is installed). Returns the files written."""
@@ -40,7 +68,7 @@ def write_diagrams(out_dir: Path = DIAGRAMS_DIR) -> list[Path]:
     scenario = load_scenario("lab")
     station = make_sim_station(scenario=scenario)
     diagrams = {"sim_station": station, "demo_scene": DemoScene(scenario),
-                "learning": _learning(station)}
+                "learning": _learning(station), "execution": _execution()}
     written = []
     for name, diagram in diagrams.items():
         dot = out_dir / f"{name}.dot"

@@ -37,3 +37,25 @@ def bowl_demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("wash_bowl") / "rec"
     synthesize_demo(scenario=scenario, task="wash_bowl", out=out)
     return out
+
+
+@pytest.fixture(scope="session")
+def learn_demo(tmp_path_factory):
+    """A small wash_bowl demonstration for learning (4 cameras, 320 x 240, 5 fps, realistic
+    noise): the configuration of `dishwash wash --quick`."""
+    from dishwash.recording.synth import demo_scenario, synthesize_demo
+
+    scenario = demo_scenario(small("lab"), "wash_bowl", cameras=4, width=320, height=240,
+                             fps=5.0, noise="realistic", seed=3)
+    out = tmp_path_factory.mktemp("learn") / "rec"
+    synthesize_demo(scenario=scenario, task="wash_bowl", out=out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def learned(learn_demo, tmp_path_factory):
+    """The policy learned from `learn_demo` (colour segmenter): (Learned, its directory)."""
+    from dishwash.learning.pipeline import learn
+
+    out = tmp_path_factory.mktemp("policy") / "policy"
+    return learn(recording=learn_demo, out=out, segmenter="color"), out

@@ -36,6 +36,8 @@ def test_diagrams(tmp_path):
     dot = (tmp_path / "sim_station.dot").read_text()
     assert "plant" in dot and "fr3.position" in dot
     assert "camera0.rgb_image" in (tmp_path / "demo_scene.dot").read_text()
+    execution = (tmp_path / "execution.dot").read_text()
+    assert "executor" in execution and "retimer" in execution
 
 
 def test_console_script_entry_point():

@@ -16,8 +16,6 @@ from dishwash.vision.fusion import Cloud
 from dishwash.vision.models import ModelBuilder
 from dishwash.vision.segmentation import make_segmenter
 
-from conftest import small
-
 
 def _cloud(centre, n=200, size=0.05, seed=0):
     rng = np.random.default_rng(seed)
@@ -55,25 +53,6 @@ def test_model_builder_system():
     env = models["environment"].points_W()
     assert models["environment"].static and len(env) > 1000
     assert np.linalg.norm(env[:, :2] - [0.2, 0.1], axis=1).min() > 0.05  # bowl's points out
-
-
-@pytest.fixture(scope="session")
-def learn_demo(tmp_path_factory):
-    """A small wash_bowl demonstration for learning (4 cameras, 320 x 240, 5 fps, realistic
-    noise)."""
-    from dishwash.recording.synth import demo_scenario, synthesize_demo
-
-    scenario = demo_scenario(small("lab"), "wash_bowl", cameras=4, width=320, height=240,
-                             fps=5.0, noise="realistic", seed=3)
-    out = tmp_path_factory.mktemp("learn") / "rec"
-    synthesize_demo(scenario=scenario, task="wash_bowl", out=out)
-    return out
-
-
-@pytest.fixture(scope="session")
-def learned(learn_demo, tmp_path_factory):
-    out = tmp_path_factory.mktemp("policy") / "policy"
-    return learn(recording=learn_demo, out=out, segmenter="color"), out
 
 
 def test_learns_the_demonstrated_primitives(learn_demo, learned):

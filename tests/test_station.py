@@ -28,7 +28,7 @@ def test_ports(station_8):
     assert s.num_input_ports() == len(INPUTS)
     cams = [f"camera{i}" for i in range(8)]
     assert s.camera_names == cams
-    expected = set(VECTOR_OUTPUTS) | {"world_state"} | {
+    expected = set(VECTOR_OUTPUTS) | {"world_state", "query_object"} | {
         f"{c}.{kind}" for c in cams for kind in ("rgb_image", "depth_image", "label_image")}
     assert {s.get_output_port(i).get_name() for i in range(s.num_output_ports())} == expected
 

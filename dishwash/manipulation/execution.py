@@ -74,6 +74,20 @@ def _symmetric_match(X_now: RigidTransform, X_demo: RigidTransform) -> RigidTran
     return X_now.multiply(RigidTransform(RotationMatrix.MakeZRotation(turn)))
 
 
+def stand_as_demonstrated(X_now: RigidTransform, X_demo: RigidTransform) -> RigidTransform:
+    """X_now with the demonstration's tilt: an object standing on the counter there stands
+    on it here (ICP's few degrees of tilt on a noisy cloud would put a fingertip reaching
+    round its base into the counter). Keeps X_now's position and its angle about the
+    vertical."""
+    z = X_demo.rotation().col(2)
+    x = X_now.rotation().col(0) - X_now.rotation().col(0) @ z * z
+    if np.linalg.norm(x) < 1e-6:
+        return RigidTransform(X_demo.rotation(), X_now.translation())
+    x /= np.linalg.norm(x)
+    return RigidTransform(RotationMatrix(np.column_stack([x, np.cross(z, x), z])),
+                          X_now.translation())
+
+
 def _anchors(params: dict, X_start_now: RigidTransform, X_start_demo: RigidTransform,
              references_now: dict, references_demo: dict) -> list[tuple[float, RigidTransform]]:
     """(time, X_delta) at the primitive's start and at each contact event whose reference is
@@ -447,7 +461,13 @@ class PolicyExecutor(LeafSystem):
     def _reach(self, context, p: Progress, t: float, q_start) -> Progress:
         prim = self.primitives[p.primitive]
         obj = prim["object"]
+        if obj not in p.poses:
+            return self._fail(context, p, t, "pose_estimation", f"the {obj} was not posed")
         X_WO = p.poses[obj]
+        if holds_object(obj) and "environment" in prim["parameters"].get(
+                "contact_set_start", []):
+            X_WO = stand_as_demonstrated(X_WO, matrix(prim["parameters"]["X_WO_start"]))
+            p = replace(p, poses={**p.poses, obj: X_WO})
         symmetry = self._policy["objects"][obj]["symmetry"]
         maintain = self._maintain_for(p.primitive)
         grasps = []
@@ -490,6 +510,8 @@ class PolicyExecutor(LeafSystem):
             return self._fail(context, p, t, "other", f"primitive {k} should maintain the contact")
         obj = prim["object"]
         grasp = p.grasp
+        if obj not in p.poses:
+            return self._fail(context, p, t, "pose_estimation", f"the {obj} was not posed")
         if grasp is None:
             return self._fail(context, p, t, "grasp", f"no grasp was chosen for the {obj}")
         # The chosen grasp is in the frame the reach planned in (the planner's proposal

@@ -50,3 +50,28 @@ class TimedTrajectory:
         s = min(max(t - self.start_time + traj.start_time(), traj.start_time()),
                 traj.end_time())
         return traj.value(s).ravel()
+
+
+class StepMemo:
+    """A stage's last answer, by the step it answered.
+
+    The PolicyExecutor checks every 10 ms whether its step is done; Drake counts each such
+    unrestricted update as a change of its state, so the `request` it outputs (unchanged)
+    is recomputed and every stage downstream would plan again each time. The stages keep
+    their last answer here, keyed by what identifies the step (each Diagram has its own
+    systems, so one run's answers never serve another's)."""
+
+    def __init__(self):
+        self._key = object()
+        self._value = None
+
+    def get(self, key, compute):
+        if key != self._key:
+            self._value = compute()
+            self._key = key
+        return self._value
+
+
+def step_key(request) -> tuple:
+    """What identifies an executor step's request."""
+    return (request.step, request.kind, request.start_time, request.label)

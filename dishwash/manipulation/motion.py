@@ -14,6 +14,7 @@ proposal works.
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -22,6 +23,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
 from dishwash.manipulation.grasps import Grasp
+from dishwash.manipulation.messages import StepMemo, step_key
 from dishwash.manipulation.planning import rrt_connect, solve_ik_path
 from dishwash.manipulation.planning_model import build_planning_model
 from dishwash.manipulation.retiming import JointPath
@@ -76,6 +78,17 @@ def _solve_path(models: _Models, model, poses: list, q_seed, rng, **kw):
     return solve_ik_path(model, poses, q_seed, rng=rng, **kw)
 
 
+def _reachable(models: _Models, model, X_WG, seeds, rng):
+    """Is the tcp pose reachable clear of the kitchen, from any of the seeds (then random
+    starts)?"""
+    r = None
+    for seed in seeds:
+        r = _solve_path(models, model, [X_WG], seed, rng, starts=2, min_distance=0.0)
+        if r.success:
+            return r
+    return r
+
+
 def _without_held(bodies: tuple) -> tuple:
     return tuple(b for b in bodies if b.parent != "hand")
 
@@ -116,9 +129,10 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
     X_ref = request.poses[0].X_WO
     tried = 0
     reasons = []
+    per_proposal = max(GRASPS_PER_PROPOSAL, MAX_TRIES // max(1, len(proposals)))
     for proposal in proposals:
         X_WO = proposal.poses[0].X_WO
-        for grasp in request.grasps[:GRASPS_PER_PROPOSAL]:
+        for grasp in request.grasps[:per_proposal]:
             if tried >= MAX_TRIES:
                 break
             tried += 1
@@ -138,9 +152,8 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                 carry = models.get(_without_held(request.bodies), request.touching,
                                    max(grasp.width, 0.0))
                 bad = next(((k, f) for k, X in enumerate(_subsample(follow, FEASIBILITY_POSES))
-                            if not (f := _solve_path(models, carry, [X], r.q[-1], rng,
-                                                     starts=3, min_distance=0.0)).success),
-                           None)
+                            if not (f := _reachable(models, carry, X, (r.q[-1], request.q_start),
+                                                    rng)).success), None)
                 if bad is not None:
                     reasons.append(f"carrying: key pose {bad[0]}: {bad[1].reason}")
                     continue
@@ -149,9 +162,10 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
             logger.info("reach: proposal turn %.0f deg, grasp %d tried", np.degrees(
                 proposal.turn), tried)
             return IkPlan(request.step, np.asarray(r.q), replace(grasp, X_OG=X_OG), tried=tried)
-    why = max(set(reasons), key=reasons.count) if reasons else "no proposal"
+    counts = Counter(r.split(" at ")[0] if r.startswith("carrying") else r for r in reasons)
+    why = "; ".join(f"{n}× {r}" for r, n in counts.most_common(3)) or "no proposal"
     return IkPlan(request.step, failure=f"motion planning: no proposal reaches {request.label} "
-                  f"({tried} tried; mostly {why})", tried=tried)
+                  f"({tried} tried: {why})", tried=tried)
 
 
 def _plan_follow(request, proposals, models, rng) -> IkPlan:
@@ -190,6 +204,7 @@ class IkSolver(LeafSystem):
     def __init__(self, X_WBase: RigidTransform, seed: int = 0):
         super().__init__()
         self._models, self._seed = _Models(X_WBase), seed
+        self._memo = StepMemo()
         self._request = self.DeclareAbstractInputPort("request", AbstractValue.Make(object()))
         self._proposals = self.DeclareAbstractInputPort("proposals",
                                                         AbstractValue.Make((-1, [])))
@@ -204,13 +219,16 @@ class IkSolver(LeafSystem):
 
     def _calc(self, context, output) -> None:
         request = self._request.Eval(context)
+        output.set_value(self._memo.get(step_key(request), lambda: self._plan(context, request)))
+
+    def _plan(self, context, request) -> IkPlan:
         _, proposals = self._proposals.Eval(context)
         rng = np.random.default_rng([self._seed, max(request.step, 0)])
         try:
-            output.set_value(plan_ik(request, proposals, self._models, rng))
+            return plan_ik(request, proposals, self._models, rng)
         except Exception as e:  # reported as the step's failure
             logger.exception("IK failed")
-            output.set_value(IkPlan(request.step, failure=f"other: IK: {e}"))
+            return IkPlan(request.step, failure=f"other: IK: {e}")
 
 
 def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) -> JointPath:
@@ -283,6 +301,7 @@ class RrtConnectPlanner(LeafSystem):
     def __init__(self, models: _Models, seed: int = 0):
         super().__init__()
         self._models, self._seed = models, seed
+        self._memo = StepMemo()
         self._request = self.DeclareAbstractInputPort("request", AbstractValue.Make(object()))
         self._plan = self.DeclareAbstractInputPort("plan", AbstractValue.Make(IkPlan()))
         self.DeclareAbstractOutputPort(
@@ -291,11 +310,14 @@ class RrtConnectPlanner(LeafSystem):
 
     def _calc(self, context, output) -> None:
         request = self._request.Eval(context)
+        output.set_value(self._memo.get(step_key(request), lambda: self._path(context, request)))
+
+    def _path(self, context, request) -> JointPath:
         rng = np.random.default_rng([self._seed, max(request.step, 0), 1])
         try:
-            output.set_value(plan_path(request, self._plan.Eval(context), self._models, rng))
+            return plan_path(request, self._plan.Eval(context), self._models, rng)
         except Exception as e:
             logger.exception("planning failed")
-            output.set_value(JointPath(step=request.step, start_time=request.start_time,
-                                       failure=f"other: planning: {e}"))
+            return JointPath(step=request.step, start_time=request.start_time,
+                             failure=f"other: planning: {e}")
 

@@ -30,6 +30,8 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.systems.framework import LeafSystem
 
+from dishwash.manipulation.messages import StepMemo, step_key
+
 TURN_STEPS = 12  # about a symmetry axis: every 30 degrees
 TILTS = np.radians([-10.0, 10.0])  # about the other axes, on the poses in the air
 SCALES = (0.75, 0.6)  # less of the demonstration's turn away from upright, in the air
@@ -158,6 +160,7 @@ class PoseProposer(LeafSystem):
 
     def __init__(self):
         super().__init__()
+        self._memo = StepMemo()
         self._request = self.DeclareAbstractInputPort("request", AbstractValue.Make(object()))
         self.DeclareAbstractOutputPort("proposals", lambda: AbstractValue.Make((-1, [])),
                                        self._calc, prerequisites_of_calc={
@@ -165,6 +168,5 @@ class PoseProposer(LeafSystem):
 
     def _calc(self, context, output) -> None:
         r = self._request.Eval(context)
-        output.set_value((r.step, propose(list(r.poses), r.symmetry,
-                                          stream_xy=r.stream_xy, tilt=r.tilt)
-                          if r.poses else []))
+        output.set_value(self._memo.get(step_key(r), lambda: (r.step, propose(
+            list(r.poses), r.symmetry, stream_xy=r.stream_xy, tilt=r.tilt) if r.poses else [])))

@@ -26,7 +26,7 @@ from pydrake.multibody.tree import RevoluteJoint, SpatialInertia, UnitInertia
 from pydrake.systems.framework import LeafSystem
 from pydrake.trajectories import PathParameterizedTrajectory, PiecewisePolynomial, Trajectory
 
-from dishwash.manipulation.messages import TimedTrajectory
+from dishwash.manipulation.messages import StepMemo, TimedTrajectory
 from dishwash.world.fr3 import ACCELERATION_LIMIT, joint_limits, make_control_plant
 
 logger = logging.getLogger(__name__)
@@ -303,7 +303,7 @@ class ToppraRetimer(LeafSystem):
 
     The output carries the path's step, start time, hand opening and force. A path with its
     `failure` set, or one Toppra cannot retime, comes out with `failure` set and no trajectory.
-    Drake's cache computes each retiming once per input value.
+    Drake's cache and a `StepMemo` compute each retiming once per path.
     """
 
     def __init__(self, velocity_limits=None, acceleration_limits=ACCELERATION_LIMIT, *,
@@ -315,6 +315,7 @@ class ToppraRetimer(LeafSystem):
         self._v_max = _limits(velocity_limits, 7, "velocity_limits")
         self._a_max = _limits(acceleration_limits, 7, "acceleration_limits")
         self._margin = margin
+        self._memo = StepMemo()
         self._path_port = self.DeclareAbstractInputPort("path", AbstractValue.Make(JointPath()))
         # Computed from the input alone, so that Drake's cache retimes once per path.
         self.DeclareAbstractOutputPort(
@@ -322,10 +323,12 @@ class ToppraRetimer(LeafSystem):
             {self.input_port_ticket(self._path_port.get_index())})
 
     def _calc(self, context, output) -> None:
-        output.set_value(retime_joint_path(self._path_port.Eval(context),
-                                           velocity_limits=self._v_max,
-                                           acceleration_limits=self._a_max,
-                                           margin=self._margin))
+        path = self._path_port.Eval(context)
+        key = (path.step, path.start_time, path.failure, path.min_duration,
+               path.waypoints.tobytes())
+        output.set_value(self._memo.get(key, lambda: retime_joint_path(
+            path, velocity_limits=self._v_max, acceleration_limits=self._a_max,
+            margin=self._margin)))
 
 
 def retime_joint_path(path: JointPath, *, velocity_limits, acceleration_limits,

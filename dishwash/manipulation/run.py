@@ -71,7 +71,7 @@ def camera_infos(station, noise: str, seed: int) -> list[CameraInfo]:
 
 
 def prompts_for(policy: dict, overrides: dict | None = None) -> dict[str, str]:
-    prompts = {o: v["prompt"] for o, v in policy["objects"].items()}
+    prompts = {o: v.get("prompt", "") for o, v in policy["objects"].items()}
     for name, text in (overrides or {}).items():
         if name not in prompts:
             raise PolicyError(f"--prompt {name}: the policy has no object {name!r}; "
@@ -82,8 +82,11 @@ def prompts_for(policy: dict, overrides: dict | None = None) -> dict[str, str]:
 
 def execution_diagram(policy: dict, root: Path, scenario: Scenario, *, segmenter: str = "color",
                       prompts: dict | None = None, seed: int = 0, work_dir: Path | None = None,
-                      meshcat=None):
+                      meshcat=None, gsam_weights: Path | None = None):
     """The station with the execution systems around it, and those systems by name."""
+    if segmenter == "label":
+        raise ValueError("--segmenter label: the label oracle reads a recording's ground "
+                         "truth, which execution must not; use color or gsam")
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", make_sim_station(scenario=scenario))
     kitchen = station.kitchen
@@ -97,7 +100,8 @@ def execution_diagram(policy: dict, root: Path, scenario: Scenario, *, segmenter
     for prim in policy["primitives"]:
         priors.setdefault(prim["object"], matrix(prim["parameters"]["X_WO_start"]))
     perception = builder.AddNamedSystem("perception", ScenePerception(
-        cams, make_segmenter(segmenter), prompts, models, kitchen.X_WRobotBase,
+        cams, make_segmenter(segmenter, gsam_weights=gsam_weights), prompts, models,
+        kitchen.X_WRobotBase,
         priors=priors))
     executor = builder.AddNamedSystem("executor", PolicyExecutor(
         policy, root, q_home=scenario.q0, work_dir=work_dir))
@@ -145,11 +149,13 @@ def execution_diagram(policy: dict, root: Path, scenario: Scenario, *, segmenter
 
 def run(*, policy, scenario: Scenario, segmenter: str = "color", prompts: dict | None = None,
         seed: int = 0, html: Path | None = None, time_limit: float = TIME_LIMIT,
-        progress=None, work_dir: Path | None = None) -> RunResult:
+        progress=None, work_dir: Path | None = None, wall_limit: float | None = None,
+        gsam_weights: Path | None = None) -> RunResult:
     """Executes the policy (a directory or its policy.json) in `scenario`. A policy that
     fails validation raises PolicyError; everything that goes wrong while running ends in
     the result's `failure`. The reconstructed kitchen's meshes go to `work_dir` (kept) or a
-    temporary directory."""
+    temporary directory. `wall_limit` (s of wall-clock time) ends a run that takes longer
+    with an `other` failure; the checks are still made."""
     t0 = time.perf_counter()
     policy_dict, root = load_policy(policy)
     meshcat = None
@@ -161,7 +167,7 @@ def run(*, policy, scenario: Scenario, segmenter: str = "color", prompts: dict |
         work.mkdir(parents=True, exist_ok=True)
         diagram, systems = execution_diagram(policy_dict, root, scenario, segmenter=segmenter,
                                              prompts=prompts, seed=seed, work_dir=work,
-                                             meshcat=meshcat)
+                                             meshcat=meshcat, gsam_weights=gsam_weights)
         seconds = {"build": time.perf_counter() - t0}
         context = diagram.CreateDefaultContext()
         simulator = Simulator(diagram, context)
@@ -173,7 +179,11 @@ def run(*, policy, scenario: Scenario, segmenter: str = "color", prompts: dict |
         t_sim = time.perf_counter()
         status = executor.GetOutputPort("status").Eval(ex_context)
         t = 0.0
+        timed_out = False
         while t < time_limit:
+            if wall_limit is not None and time.perf_counter() - t0 > wall_limit:
+                timed_out = True
+                break
             t = min(t + CHECK_PERIOD, time_limit)
             simulator.AdvanceTo(t)
             status = executor.GetOutputPort("status").Eval(ex_context)
@@ -192,6 +202,9 @@ def run(*, policy, scenario: Scenario, segmenter: str = "color", prompts: dict |
         collisions = tasks.kitchen_collisions(tasks.GetMyContextFromRoot(context))
         samples = systems["command_log"].FindLog(context).data().T
     failure = status.failure.to_json() if status.failure else None
+    if failure is None and timed_out:
+        failure = {"kind": "other", "step": status.request.label,
+                   "message": f"stopped after {wall_limit:.0f} s of wall-clock time"}
     if failure is None and status.phase != "done":
         failure = {"kind": "other", "step": status.request.label,
                    "message": f"not done after {time_limit:.0f} s of simulated time"}

@@ -19,6 +19,7 @@ RGB-D cameras, and the robot's own controllers, behind the ports every downstrea
     - camera0.label_image
     - ...
     - world_state (sim only: ground truth, for task checks and scorers)
+    - query_object (sim only: SceneGraph's geometry, for visualizers such as Meshcat)
 
 Depth images are uint16 millimetres (depth unit 0.001 m), as the D435 gives them; label
 images hold the render label of each pixel's body (`SimStation.labels()`).
@@ -64,6 +65,8 @@ class SimStation(WorldFacts, Diagram):
         self._add_controllers(builder)
         export_cameras(builder, self._world)
         self._add_world_state(builder)
+        # Sim only, as in Drake's hardware_sim station: what a visualizer draws.
+        builder.ExportOutput(self._world.scene_graph.get_query_output_port(), "query_object")
         builder.BuildInto(self)
         self.set_name("sim_station")
 
