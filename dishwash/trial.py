@@ -25,6 +25,8 @@ import numpy as np
 from dishwash.config import Scenario, ScenarioError, load_scenario
 from dishwash.fileio import publish_file
 from dishwash.learning.policy import PolicyError, load_policy
+from dishwash.recording.script import TASKS
+from dishwash.recording.synth import demo_scenario
 from dishwash.vision.segmentation import SegmenterError
 from dishwash.world.dishes import SEEN, UNSEEN, DishSpec, get_dish
 from dishwash.world.kitchens import KITCHENS, KitchenSpec
@@ -148,11 +150,14 @@ def _overrides(seed: int | None, cameras: int | None, width: int | None,
 
 def trial_scenario(scenario, *, dishes: str | None = None, seed: int | None = None,
                    cameras: int | None = None, width: int | None = None,
-                   height: int | None = None) -> Scenario:
+                   height: int | None = None, task: str | None = None) -> Scenario:
     """The scene of one trial: `scenario` (a shipped name or a file) with the command line's
-    seed and cameras, its dishes swapped for the `dishes` set ("seen", "unseen" or None to
-    keep them), jittered by the seed."""
+    seed and cameras, with the dish of `task` (e.g. wash_cup: the scenario's cup, else the
+    seen cup at its first dish's place), its dishes swapped for the `dishes` set ("seen",
+    "unseen" or None to keep them), jittered by the seed."""
     loaded = load_scenario(scenario, _overrides(seed, cameras, width, height))
+    if task is not None:
+        loaded = demo_scenario(loaded, task)
     if dishes is not None:
         loaded = swap_dishes(loaded, dishes)
     return jitter(loaded, seed or 0)
@@ -197,8 +202,9 @@ def run_trial(*, policy, scenario, dishes: str | None = None, seed: int | None =
     except PolicyError as e:
         raise TrialError("load policy", str(e)) from None
     try:
+        task = next((t for t in TASKS if t in str(policy_dict.get("task", ""))), None)
         scene = trial_scenario(scenario, dishes=dishes, seed=seed, cameras=cameras,
-                               width=width, height=height)
+                               width=width, height=height, task=task)
     except ValueError as e:  # ScenarioError, or a bad seed or dish set
         raise TrialError("load scenario", str(e)) from None
     try:
