@@ -160,3 +160,12 @@ def test_wash_replaces_an_earlier_report_only(tmp_path):
     publish_dir(stage, out)
     assert json.loads((out / "report.json").read_text()) == {"new": 1}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["report"]
+
+
+def test_the_policys_task_puts_its_dish_in_the_scene():
+    from dishwash.trial import trial_scenario
+
+    scene = trial_scenario("lab", dishes="seen", task="wash_cup")
+    assert [(d.name, d.dish) for d in scene.dishes] == [("cup", "yellow_cup")]
+    unseen = trial_scenario("lab", dishes="unseen", task="wash_fork")
+    assert [d.name for d in unseen.dishes] == ["fork"] and unseen.dishes[0].dish != "orange_fork"
