@@ -147,6 +147,10 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                 reasons.append(f"{r.reason} at approach pose {r.failed_index}")
                 continue
             r = replace(r, q=np.asarray(r.q)[::-1])
+            strict = models.get(request.bodies, (), grasp.opening)
+            if not strict.config_free(r.q[0]):  # the coarse convex parts cap a bowl's opening,
+                reasons.append("the approach meets the object")  # so only before it
+                continue
             follow = [k.X_WO.multiply(X_OG) for k in proposal.poses[1:]]
             if follow:
                 carry = models.get(_without_held(request.bodies), request.touching,
@@ -249,17 +253,24 @@ def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) 
         opening = message["opening"] = plan.grasp.opening
     model = models.get(_without_held(request.bodies) if request.kind == "follow"
                        else request.bodies, request.touching, opening)
+    # Until the hand is above its grasp, the object it will grasp is an obstacle like any
+    # other: only the moves of a reach after its first (pre-grasp) pose may touch it.
+    strict = models.get(request.bodies, (), opening) if request.kind == "reach" else model
     path = [np.asarray(request.q_start)]
     first = q[0]
-    if not model.edge_free(request.q_start, first):
-        link = rrt_connect(model, request.q_start, first, rng=rng)
+    if not strict.edge_free(request.q_start, first):
+        link = rrt_connect(strict, request.q_start, first, rng=rng)
         if link is None:
             return JointPath(**message, failure=f"motion planning: no path to {request.label}")
         path += list(link[1:])
     else:
         path.append(first)
+    last = len(path)  # up to the pre-grasp, checked against everything
     path += list(q[1:])
-    if not model.path_free(np.asarray(path)):
+    if request.kind != "reach":
+        last = len(path)
+    if not strict.path_free(np.asarray(path[:last])) or not model.path_free(
+            np.asarray(path[max(0, last - 1):])):
         return JointPath(**message, failure=f"motion planning: the path to {request.label} "
                          "collides when checked at fine resolution")
     if request.kind == "follow" and not _carried_free(request, plan, models):
