@@ -301,9 +301,9 @@ class PolicyExecutor(LeafSystem):
         recovering = p.request.label == "recover"
         q_now = np.asarray(self._q.Eval(context), float)
         if following and not recovering:
-            request = self._request(p, t, q_now, kind="move", retreat=0.0,
+            request = self._request(p, t, q_now, kind="move", retreat=RETREAT,
                                     q_goal=self._q_home, bodies=p.environment,
-                                    opening=HAND_MAX_OPENING, label="recover")
+                                    opening=self._release(p), label="recover")
             return replace(p, phase="retreat", primitive=following[0] - 1, step=p.step + 1,
                            request=request, grasp=None)
         return replace(p, phase="failed", request=replace(
@@ -521,8 +521,9 @@ class PolicyExecutor(LeafSystem):
                                   symmetry)
         request = self._request(
             p, t, q_start, kind="follow", poses=tuple(poses), symmetry="none",
-            grasps=(grasp,), bodies=self._bodies(p, p.poses, held=obj,
-                                                 X_GO=grasp.X_OG.inverse()),
+            grasps=(grasp,), bodies=self._bodies(
+                p, p.poses, held=obj if holds_object(obj) else None,
+                X_GO=grasp.X_OG.inverse()),
             touching=(obj,), opening=0.0, force=GRASP_FORCE, tilt=holds_object(obj),
             stream_xy=self._stream(p),
             min_duration=float(prim["end"]) - float(prim["start"]),
