@@ -524,8 +524,9 @@ class PolicyExecutor(LeafSystem):
             grasps=(grasp,), bodies=self._bodies(
                 p, p.poses, held=obj if holds_object(obj) else None,
                 X_GO=grasp.X_OG.inverse()),
-            touching=(obj,), opening=0.0, force=GRASP_FORCE, tilt=holds_object(obj),
-            stream_xy=self._stream(p),
+            # a held dish is part of the hand in the planning model; a pushed lever is touched
+            touching=() if holds_object(obj) else (obj,), opening=0.0, force=GRASP_FORCE,
+            tilt=holds_object(obj), stream_xy=self._stream(p),
             min_duration=float(prim["end"]) - float(prim["start"]),
             label=f"{obj}: maintain the contact")
         return replace(p, phase="follow", primitive=k, step=p.step + 1, request=request)

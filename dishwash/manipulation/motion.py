@@ -153,7 +153,9 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                 continue
             follow = [k.X_WO.multiply(X_OG) for k in proposal.poses[1:]]
             if follow:
-                carry = models.get(_without_held(request.bodies), request.touching,
+                # carried, the object is in the hand, not where it stood
+                carry = models.get(tuple(b for b in _without_held(request.bodies)
+                                         if b.name not in request.touching), (),
                                    max(grasp.width, 0.0))
                 bad = next(((k, f) for k, X in enumerate(_subsample(follow, FEASIBILITY_POSES))
                             if not (f := _reachable(models, carry, X, (r.q[-1], request.q_start),
