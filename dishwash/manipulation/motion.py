@@ -22,6 +22,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
+from dishwash.learning.waypoints import interpolate
 from dishwash.manipulation.grasps import Grasp
 from dishwash.manipulation.messages import StepMemo, step_key
 from dishwash.manipulation.planning import rrt_connect, solve_ik_path
@@ -46,6 +47,7 @@ class IkPlan:
     grasp: Grasp | None = None
     failure: str | None = None
     tried: int = 0
+    air: tuple = ()  # for a follow: which of the configurations hold the object in the air
 
 
 class _Models:
@@ -174,17 +176,39 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                   f"({tried} tried: {why})", tried=tried)
 
 
+def _dense(key_poses, X_OG: RigidTransform, step: float = 0.03, turn: float = 0.15):
+    """The tcp poses along the object's key poses, with poses interpolated between them so
+    that no two follow each other more than `step` m or `turn` rad apart (IK seeded from
+    the last answer then stays on one branch), and which of them are in the air."""
+    out, air = [], []
+    for k, (a, b) in enumerate(zip(key_poses[:-1], key_poses[1:], strict=True)):
+        d = np.linalg.norm(b.X_WO.translation() - a.X_WO.translation())
+        angle = a.X_WO.rotation().InvertAndCompose(b.X_WO.rotation()).ToAngleAxis().angle()
+        n = max(1, int(np.ceil(max(d / step, angle / turn))))
+        for i in range(n):
+            out.append(interpolate(a.X_WO, b.X_WO, i / n).multiply(X_OG))
+            air.append("environment" not in a.touching or (i > 0 and "environment" not in
+                                                           b.touching))
+        if k == len(key_poses) - 2:
+            out.append(b.X_WO.multiply(X_OG))
+            air.append("environment" not in b.touching)
+    if len(key_poses) == 1:
+        out, air = [key_poses[0].X_WO.multiply(X_OG)], ["environment" not in
+                                                        key_poses[0].touching]
+    return out, air
+
+
 def _plan_follow(request, proposals, models, rng) -> IkPlan:
     grasp = request.grasps[0]
     model = models.get(_without_held(request.bodies), request.touching, grasp.width)
     reasons = []
     for n, proposal in enumerate(proposals[:MAX_TRIES]):
-        poses = [k.X_WO.multiply(proposal.grip()).multiply(grasp.X_OG)
-                 for k in proposal.poses]
+        X_OG = proposal.grip().multiply(grasp.X_OG)
+        poses, air = _dense(proposal.poses, X_OG)
         r = _solve_path(models, model, poses, request.q_start, rng, starts=1, max_jump=1.0,
                         min_distance=0.0)
         if r.success:
-            return IkPlan(request.step, np.asarray(r.q), grasp, tried=n + 1)
+            return IkPlan(request.step, np.asarray(r.q), grasp, tried=n + 1, air=tuple(air))
         reasons.append(f"{r.reason} at key pose {r.failed_index}")
     return IkPlan(request.step, failure="motion planning: no proposal carries the object "
                   f"({len(reasons)} tried; first: {reasons[0] if reasons else 'none'})",
@@ -290,7 +314,7 @@ def _carried_free(request, plan: IkPlan, models: _Models) -> bool:
     """The held object clears the kitchen wherever it is in the air (at the start and the
     end it stands on something, as meant)."""
     held = models.get(request.bodies, request.touching, plan.grasp.width)
-    air = [k for k, pose in enumerate(request.poses) if "environment" not in pose.touching]
+    air = [k for k, up in enumerate(plan.air) if up]
     runs = np.split(np.asarray(air), np.flatnonzero(np.diff(air) > 1) + 1) if air else []
     return all(held.path_free(np.asarray(plan.q)[run]) for run in runs if len(run))
 
