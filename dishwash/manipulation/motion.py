@@ -34,6 +34,7 @@ logger = logging.getLogger(__name__)
 FEASIBILITY_POSES = 6  # key poses of the maintained contact checked while choosing a grasp
 MAX_TRIES = 60  # (proposal, grasp) pairs tried for one reach
 GRASPS_PER_PROPOSAL = 4  # the best grasps tried with each proposal
+MAX_JUMP = 0.5  # rad between successive IK answers of a carried path before RRT joins them
 PADDING = 0.003  # m kept between the robot and the reconstructed kitchen
 
 
@@ -198,6 +199,22 @@ def _dense(key_poses, X_OG: RigidTransform, step: float = 0.03, turn: float = 0.
     return out, air
 
 
+def _follow_ik(models: _Models, model, poses: list, q_start, rng) -> tuple:
+    """IK along the dense tcp poses, each seeded from the last answer; where that fails or
+    jumps, a multi-start at that pose (the arm changes branch there, and the path planner
+    joins the two by RRT-Connect with the object in the hand). Returns (q, reason)."""
+    out, previous = [], np.asarray(q_start)
+    for i, X in enumerate(poses):
+        r = _solve_path(models, model, [X], previous, rng, starts=1, min_distance=0.0)
+        if not r.success or np.max(np.abs(r.q[0] - previous)) > MAX_JUMP:
+            r = _solve_path(models, model, [X], previous, rng, starts=4, min_distance=0.0)
+        if not r.success:
+            return None, f"{r.reason.split(': ', 1)[-1]} at key pose {i}"
+        out.append(np.asarray(r.q[0]))
+        previous = out[-1]
+    return np.asarray(out), ""
+
+
 def _plan_follow(request, proposals, models, rng) -> IkPlan:
     grasp = request.grasps[0]
     model = models.get(_without_held(request.bodies), request.touching, grasp.width)
@@ -205,11 +222,10 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
     for n, proposal in enumerate(proposals[:MAX_TRIES]):
         X_OG = proposal.grip().multiply(grasp.X_OG)
         poses, air = _dense(proposal.poses, X_OG)
-        r = _solve_path(models, model, poses, request.q_start, rng, starts=1, max_jump=1.0,
-                        min_distance=0.0)
-        if r.success:
-            return IkPlan(request.step, np.asarray(r.q), grasp, tried=n + 1, air=tuple(air))
-        reasons.append(f"{r.reason} at key pose {r.failed_index}")
+        q, why = _follow_ik(models, model, poses, request.q_start, rng)
+        if q is not None:
+            return IkPlan(request.step, q, grasp, tried=n + 1, air=tuple(air))
+        reasons.append(why)
     return IkPlan(request.step, failure="motion planning: no proposal carries the object "
                   f"({len(reasons)} tried; first: {reasons[0] if reasons else 'none'})",
                   tried=len(reasons))
@@ -279,6 +295,12 @@ def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) 
         opening = message["opening"] = plan.grasp.opening
     model = models.get(_without_held(request.bodies) if request.kind == "follow"
                        else request.bodies, request.touching, opening)
+    if request.kind == "follow":
+        joined = _join_jumps(request, plan, models, rng)
+        if joined is None:
+            return JointPath(**message, failure="motion planning: no path joins the carried "
+                             f"path where the arm changes branch ({request.label})")
+        plan, q = joined, np.asarray(joined.q)
     # Until the hand is above its grasp, the object it will grasp is an obstacle like any
     # other: only the moves of a reach after its first (pre-grasp) pose may touch it.
     strict = models.get(request.bodies, (), opening) if request.kind == "reach" else model
@@ -308,6 +330,24 @@ def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) 
             return JointPath(**message, failure="motion planning: no path home")
         path += list(home[1:])
     return JointPath(**message, waypoints=np.asarray(path))
+
+
+def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
+    """The follow's configurations with every jump over MAX_JUMP replaced by an RRT-Connect
+    path, planned with the object in the hand (in the air, where such jumps happen)."""
+    held = models.get(request.bodies, request.touching, plan.grasp.width)
+    q, air = [np.asarray(plan.q[0])], [plan.air[0] if plan.air else True]
+    for k in range(1, len(plan.q)):
+        a, b = np.asarray(plan.q[k - 1]), np.asarray(plan.q[k])
+        if np.max(np.abs(b - a)) > MAX_JUMP:
+            link = rrt_connect(held, a, b, rng=rng)
+            if link is None:
+                return None
+            q += list(link[1:-1])
+            air += [True] * (len(link) - 2)
+        q.append(b)
+        air.append(plan.air[k] if k < len(plan.air) else True)
+    return replace(plan, q=np.asarray(q), air=tuple(air))
 
 
 def _carried_free(request, plan: IkPlan, models: _Models) -> bool:
