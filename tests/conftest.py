@@ -26,30 +26,30 @@ def _asset_cache(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("DISHWASH_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
 
 
+def _bowl_demo(tmp_path_factory, folder: str, width: int, height: int):
+    """A wash_bowl demonstration in the lab: 4 cameras at width x height, 5 fps, realistic
+    noise, seed 3."""
+    from dishwash.recording.synth import demo_scenario, synthesize_demo
+
+    scenario = demo_scenario(small("lab"), "wash_bowl", cameras=4, width=width, height=height,
+                             fps=5.0, noise="realistic", seed=3)
+    out = tmp_path_factory.mktemp(folder) / "rec"
+    synthesize_demo(scenario=scenario, task="wash_bowl", out=out)
+    return out
+
+
 @pytest.fixture(scope="session")
 def bowl_demo(tmp_path_factory):
     """A small synthetic wash_bowl demonstration (4 cameras, 96 x 72, 5 fps, realistic noise),
     made once per test session."""
-    from dishwash.recording.synth import demo_scenario, synthesize_demo
-
-    scenario = demo_scenario(small("lab"), "wash_bowl", cameras=4, width=96, height=72,
-                             fps=5.0, noise="realistic", seed=3)
-    out = tmp_path_factory.mktemp("wash_bowl") / "rec"
-    synthesize_demo(scenario=scenario, task="wash_bowl", out=out)
-    return out
+    return _bowl_demo(tmp_path_factory, "wash_bowl", 96, 72)
 
 
 @pytest.fixture(scope="session")
 def learn_demo(tmp_path_factory):
     """A small wash_bowl demonstration for learning (4 cameras, 320 x 240, 5 fps, realistic
     noise): the configuration of `dishwash wash --quick`."""
-    from dishwash.recording.synth import demo_scenario, synthesize_demo
-
-    scenario = demo_scenario(small("lab"), "wash_bowl", cameras=4, width=320, height=240,
-                             fps=5.0, noise="realistic", seed=3)
-    out = tmp_path_factory.mktemp("learn") / "rec"
-    synthesize_demo(scenario=scenario, task="wash_bowl", out=out)
-    return out
+    return _bowl_demo(tmp_path_factory, "learn", 320, 240)
 
 
 @pytest.fixture(scope="session")

@@ -174,8 +174,8 @@ class PlanRequest:
     """One step for the planners. `kind`: "reach" (tcp to the grasp: targets are the
     object's key poses, the first where it is now, the rest the maintained contact's, which
     the chosen grasp must also reach), "follow" (the object along its key poses in the
-    hand), "move" (the tcp to `tcp_goals` in turn, then to `q_goal` if given) or "hold"
-    (stay; the hand changes)."""
+    hand), "move" (the tcp `retreat` back along its approach, then to `q_goal` if given) or
+    "hold" (stay; the hand changes)."""
 
     step: int = -1
     kind: str = "hold"
@@ -186,7 +186,6 @@ class PlanRequest:
     poses: tuple = ()  # KeyPose, object poses (reach, follow)
     symmetry: str = "none"
     grasps: tuple = ()  # Grasp candidates in the object frame
-    tcp_goals: tuple = ()  # RigidTransform
     q_goal: np.ndarray | None = None
     min_duration: float = 0.0
     opening: float = HAND_MAX_OPENING

@@ -30,10 +30,6 @@ TIP_HEIGHT = 0.035  # m above the object's base the fingertips should stay
 APPROACH_SPARE = 0.025  # m the hand opens wider than the grasp's width to slide in
 
 
-class GraspError(RuntimeError):
-    """No antipodal, collision-free grasp at the contact location."""
-
-
 @dataclass(frozen=True)
 class Grasp:
     X_OG: RigidTransform  # the tcp in the object frame

@@ -110,13 +110,11 @@ def plan_ik(request, proposals: list, models: _Models, rng: np.random.Generator)
     if request.kind == "move":
         model = models.get(_without_held(request.bodies), request.touching,
                            request.opening)
-        X = model.X_WG(request.q_start)
-        goals = list(request.tcp_goals)
-        if request.retreat > 0:
-            goals.insert(0, RigidTransform(X.rotation(), X.translation()
-                                           - request.retreat * X.rotation().col(2)))
-        if not goals:
+        if request.retreat <= 0:
             return IkPlan(step, np.asarray([request.q_start]))
+        X = model.X_WG(request.q_start)
+        goals = [RigidTransform(X.rotation(), X.translation()
+                                - request.retreat * X.rotation().col(2))]
         r = _solve_path(models, model, goals, request.q_start, rng, min_distance=0.0)
         if not r.success:
             return IkPlan(step, failure=f"motion planning: IK for the retreat ({r.reason})")

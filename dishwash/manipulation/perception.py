@@ -40,10 +40,6 @@ MIN_POINTS = 30  # an object seen with fewer points is not seen
 PRIOR_SLACK = 0.03  # fitness a pose near the prior may give up to a global estimate
 
 
-class PerceptionError(RuntimeError):
-    """An object the policy needs is not in the scene (or cannot be posed)."""
-
-
 def model_cloud(mesh_path, points: int = MODEL_POINTS, seed: int = 0) -> Cloud:
     """Points on a policy model's surface, in its frame O."""
     mesh = trimesh.load(mesh_path, force="mesh")
