@@ -15,6 +15,7 @@ from dishwash.manipulation.execution import (
     PolicyExecutor,
     Progress,
     _symmetric_match,
+    about_one_axis,
     object_trajectory,
     push_direction,
 )
@@ -96,6 +97,25 @@ def test_push_direction_is_where_the_contact_moved():
                                              [(0, 0.0), (0.5, 0.3), (1.0, 0.6)]]}}
     d = push_direction(maintain, [0.0, 0.0, 0.08])
     assert d[0] < -0.9 and abs(d[1]) < 1e-9
+
+
+def test_a_hinged_objects_turns_are_about_one_axis():
+    """A lever tipping about y, tracked with a wobble of up to 10 degrees about z: the
+    projected poses turn about one axis, near y, by about the tips."""
+    rng = np.random.default_rng(0)
+    tips = np.linspace(0.0, 0.6, 10)
+    tracked = [RigidTransform(RotationMatrix.MakeYRotation(-a).multiply(
+        RotationMatrix.MakeZRotation(rng.uniform(-0.17, 0.17) if a else 0.0)),
+        [0.5, 0.0, 1.0]) for a in tips]
+    for a, X in list(zip(tips, about_one_axis(tracked), strict=True))[1:]:
+        turn = X.rotation().ToAngleAxis()
+        assert abs(turn.angle() - a) < np.radians(4)
+        assert abs(turn.axis() @ [0.0, -1.0, 0.0]) > np.cos(np.radians(8))
+        np.testing.assert_allclose(X.translation(), [0.5, 0.0, 1.0])
+    axes = [X.rotation().ToAngleAxis().axis() for X in about_one_axis(tracked)[1:]]
+    assert all(abs(v @ axes[0]) > 1 - 1e-9 for v in axes)
+    still = [RigidTransform([0.1, 0, 0])] * 3
+    assert all(X.IsExactlyEqualTo(still[0]) for X in about_one_axis(still))
 
 
 @pytest.fixture(scope="module")

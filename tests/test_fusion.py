@@ -13,7 +13,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import CameraConfig, RgbdSensor
 
 from dishwash.recording.format import CameraInfo
-from dishwash.vision.fusion import Cloud, PointCloudFusion, Workspace, deproject, fuse
+from dishwash.vision.fusion import Cloud, PointCloudFusion, Workspace, deproject, fuse, tsdf_fuse
 from dishwash.world.cameras import intrinsic_matrix, look_at
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "open3d-rgbd"
@@ -158,3 +158,48 @@ def test_external_icp_recovers_the_relative_pose():
     err = np.linalg.inv(truth) @ result.transformation
     assert np.linalg.norm(err[:3, 3]) < 0.01
     assert np.degrees(np.arccos(np.clip((np.trace(err[:3, :3]) - 1) / 2, -1, 1))) < 1.0
+
+
+def _rendered_views(diagram, cams):
+    context = diagram.CreateDefaultContext()
+    out = []
+    for c in cams:
+        rgb = np.asarray(diagram.GetOutputPort(f"{c.name}.rgb_image").Eval(context).data)
+        depth = np.asarray(diagram.GetOutputPort(f"{c.name}.depth_image").Eval(context).data)
+        out.append((np.where(np.isfinite(depth[:, :, 0]), depth[:, :, 0], 0.0), c.K, c.X_WC,
+                    rgb[:, :, :3].copy()))
+    return out
+
+
+def test_tsdf_fusion_averages_the_noise_of_many_frames():
+    """Ten frames of the two cameras, each with 6 mm of depth noise: one frame's points
+    scatter round the box's faces; the signed distance volume's lie on them."""
+    diagram, cams = _two_camera_box()
+    clean = _rendered_views(diagram, cams)
+    rng = np.random.default_rng(0)
+    frames = [(np.where(d > 0, d + rng.normal(0, 0.006, d.shape), 0.0).astype(np.float32),
+               K, X, rgb) for _ in range(10) for d, K, X, rgb in clean]
+    workspace = Workspace((-0.3, -0.3, -0.2), (0.3, 0.3, 0.2))
+    one = fuse([(d, K, X, rgb, None) for d, K, X, rgb in frames[:2]], workspace, voxel=0.0)
+    fused = tsdf_fuse(frames, workspace, voxel=0.004, truncation=0.02)
+    assert len(fused) > 500
+    single = np.percentile(_distance_to_box_surface(one.points), 90)
+    assert np.percentile(_distance_to_box_surface(fused.points), 90) < single / 2
+    assert workspace.contains(fused.points).all()
+
+
+def test_tsdf_fusion_leaves_masked_pixels_out():
+    """Pixels at depth 0 add nothing: with the top face's pixels masked, the volume has no
+    surface there."""
+    diagram, cams = _two_camera_box()
+    views = []
+    for d, K, X, rgb in _rendered_views(diagram, cams):
+        p = deproject(d, K, X)  # row-major over the pixels with depth
+        top = np.zeros(d.shape, bool)
+        top[d > 0] = np.abs(p.points[:, 2] - BOX[2] / 2) < 0.002
+        views.append((np.where(top, 0.0, d).astype(np.float32), K, X, rgb))
+    fused = tsdf_fuse(views, Workspace((-0.3, -0.3, -0.2), (0.3, 0.3, 0.2)), voxel=0.004,
+                      truncation=0.012)
+    assert len(fused) > 300
+    centre = (np.abs(fused.points[:, 0]) < 0.1) & (np.abs(fused.points[:, 1]) < 0.05)
+    assert not (centre & (np.abs(fused.points[:, 2] - BOX[2] / 2) < 0.004)).any()

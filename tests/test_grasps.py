@@ -18,6 +18,7 @@ from dishwash.manipulation.grasps import (
     diverse,
     grasps_at,
     pre_grasp,
+    push_contacts,
 )
 from dishwash.world.fr3 import HAND_MAX_OPENING
 
@@ -258,3 +259,17 @@ def test_mesh_query_on_the_lever():
     hits = query.crossings(np.array([-0.05, 0.0, 0.05]), np.array([1.0, 0.0, 0.0]), 0.1)
     np.testing.assert_allclose([s for s, _ in hits], [0.041, 0.059], atol=1e-5)
     assert query.crossings(np.array([-0.05, 0.0, 0.05]), np.array([1.0, 0, 0]), 0.03) == []
+
+
+def test_pushes_try_each_offset_before_another_approach():
+    """Beside a faucet's column the demonstrated spot may leave the fingers no room while
+    8 mm to one side does: the first candidates are at distinct spots on the pushed face,
+    the demonstrated one first, each facing along the push."""
+    contact = np.array([0.009, 0.0, 0.08])  # on the +x face, near the top
+    pushes = push_contacts(_lever(), contact, RigidTransform(), [-1.0, 0.0, 0.0])
+    spots = [tuple(np.round(g.X_OG.translation(), 4)) for g in pushes[:5]]
+    assert len(set(spots)) == 5
+    assert np.linalg.norm(np.array(spots[0])[1:] - contact[1:]) < 1e-6
+    for g in pushes:
+        assert g.push and g.opening == 0.0
+        np.testing.assert_allclose(g.X_OG.rotation().col(0), [-1.0, 0.0, 0.0], atol=1e-9)

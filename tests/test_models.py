@@ -9,7 +9,16 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
 
 from dishwash.vision.fusion import Cloud, deproject
-from dishwash.vision.models import convex_parts, poisson_mesh, remove_outliers, write_model
+from dishwash.vision.models import (
+    Decomposition,
+    convex_parts,
+    convex_parts_near,
+    cut_out,
+    environment_model,
+    poisson_mesh,
+    remove_outliers,
+    write_model,
+)
 from dishwash.world.dishes import DISHES, profile_mesh
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "open3d-rgbd"
@@ -92,3 +101,59 @@ def test_outliers_and_poisson_on_a_real_kinect_frame():
                         o3d.core.Tensor(mesh.faces, o3d.core.uint32))
     d = scene.compute_distance(o3d.core.Tensor(kept.points[::20], o3d.core.float32)).numpy()
     assert np.median(d) < 0.01
+
+
+def _inside_any(parts, p) -> bool:
+    from scipy.spatial import ConvexHull
+
+    for part in parts:
+        hull = ConvexHull(part.vertices)
+        if (hull.equations[:, :3] @ p + hull.equations[:, 3] <= 0).all():
+            return True
+    return False
+
+
+def test_a_fine_box_keeps_the_gap_the_whole_kitchen_fills():
+    """A counter 1.5 m long with two posts on it 1.4 cm apart (a faucet's column and its
+    lever): decomposed whole, the gap between them is in a part; with a box round the posts
+    decomposed on its own, it is not."""
+    counter = trimesh.creation.box((1.5, 0.6, 0.04))
+    counter.apply_translation([0.0, 0.0, -0.02])
+    posts = [trimesh.creation.box((0.03, 0.03, 0.2)) for _ in range(2)]
+    posts[0].apply_translation([0.0, -0.022, 0.1])
+    posts[1].apply_translation([0.0, 0.022, 0.1])
+    scene = trimesh.util.concatenate([counter, *posts])
+    coarse = Decomposition(threshold=0.1, max_parts=8, max_faces=2000, preprocess=30)
+    gap = np.array([0.0, 0.0, 0.12])
+    assert _inside_any(convex_parts(scene, coarse), gap)
+    near = convex_parts_near(scene, [((-0.1, -0.1, 0.01), (0.1, 0.1, 0.3))], coarse,
+                             Decomposition(threshold=0.04, max_parts=8, preprocess=60,
+                                           resolution=1000))
+    assert not _inside_any(near, gap)
+    # the posts' walls are still there (the faces cut off at the box's edge leave the
+    # posts open, and open surfaces come out as shells)
+    assert _inside_any(near, np.array([0.0, 0.036, 0.12]))
+    assert _inside_any(near, np.array([0.0, -0.036, 0.12]))
+    assert _inside_any(near, np.array([0.5, 0.0, -0.02]))  # and the counter
+
+
+def test_environment_leaves_each_object_out_by_its_own_clearance():
+    rng = np.random.default_rng(0)
+    scene = Cloud(np.column_stack([rng.uniform(-0.5, 0.5, (20000, 2)), np.zeros(20000)]),
+                  np.ones((20000, 3)))
+    bowl = Cloud(np.array([[-0.2, 0.0, 0.0]]), np.ones((1, 3)))
+    lever = Cloud(np.array([[0.2, 0.0, 0.0]]), np.ones((1, 3)))
+    env = environment_model(scene, [bowl, lever], clearance=[0.05, 0.015], voxel=0.005)
+    d_bowl = np.linalg.norm(env.cloud.points - bowl.points, axis=1)
+    d_lever = np.linalg.norm(env.cloud.points - lever.points, axis=1)
+    assert d_bowl.min() > 0.05 and d_lever.min() > 0.015
+    assert ((d_lever > 0.015) & (d_lever < 0.03)).sum() > 10  # only 1.5 cm round the lever
+
+
+def test_cut_out_removes_the_guessed_surface_where_an_object_was():
+    plane = trimesh.creation.box((0.4, 0.4, 0.001)).subdivide().subdivide().subdivide()
+    lever = np.array([[0.0, 0.0, 0.0]])
+    out = cut_out(plane, lever, 0.05)
+    assert np.linalg.norm(out.triangles_center - lever, axis=1).min() > 0.05
+    assert len(out.faces) > 0.8 * len(plane.faces)
+    assert cut_out(plane, np.zeros((0, 3)), 0.05) is plane

@@ -20,7 +20,7 @@ from dishwash.manipulation.perception import (
     perceive,
 )
 from dishwash.recording.format import CameraInfo
-from dishwash.vision.fusion import Cloud, Workspace
+from dishwash.vision.fusion import Cloud, Workspace, deproject
 from dishwash.vision.segmentation import ColorSegmenter
 from dishwash.world.dishes import get_dish, profile_mesh
 from dishwash.world.fr3 import FINGER_JOINTS, Q_READY, add_fr3_and_hand
@@ -331,3 +331,15 @@ def test_scene_perception_system(synthetic, models):
     _assert_posed(obs, "bowl")
     _assert_posed(obs, "lever")
     assert isinstance(obs.clouds["bowl"], Cloud)
+
+
+def test_perceive_environment_views_leave_out_the_objects_and_the_robot(synthetic, models):
+    """Each camera's depth for the environment: the pixels on the robot (here everything
+    beyond x = 0.5) and on the bowl are at 0; the table's are kept."""
+    obs = perceive(synthetic.views, synthetic.cameras, ColorSegmenter(), PROMPTS, models,
+                   lambda p: p[:, 0] > 0.5, Workspace())
+    assert len(obs.views) == len(synthetic.cameras)
+    kept = Cloud.concatenate(deproject(d, K, X_WC) for d, K, X_WC, _ in obs.views).points
+    assert (kept[:, 0] <= 0.5).all()
+    assert synthetic.distance("bowl", kept).min() > 0.03
+    assert (np.abs(kept[:, 2] - 0.9) < 0.005).sum() > 500

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import LeafSystem
@@ -33,8 +34,9 @@ from pydrake.systems.framework import LeafSystem
 from dishwash.learning.waypoints import interpolate
 from dishwash.manipulation.grasps import Grasp, grasps_at, push_contacts
 from dishwash.manipulation.messages import MeshBody, TimedTrajectory
+from dishwash.manipulation.perception import FIXTURE_CLEARANCE, FIXTURES, flatten_supports
 from dishwash.manipulation.proposals import KeyPose
-from dishwash.vision.fusion import Cloud
+from dishwash.vision.fusion import tsdf_fuse
 from dishwash.vision.models import PLANNING_PARTS, build_meshes, environment_model
 from dishwash.world.fr3 import HAND_MAX_OPENING
 
@@ -44,6 +46,8 @@ FIXED = ("outlet",)  # objects that never move
 FAILURES = ("pose_estimation", "motion_planning", "grasp", "other")
 TRIM = 0.015  # m: environment mesh faces farther than this from its cloud are not there
 SURVEY_FRAMES = 5  # camera frames fused into the environment model
+TSDF_VOXEL = 0.01  # m
+FINE_MARGIN = 0.1  # m round the fixtures where the kitchen is decomposed finely
 CLOSE_TIME = 1.2  # s for the fingers to close (or open) and settle
 GRASP_FORCE = 40.0  # N
 RETREAT = 0.08  # m back along the approach after letting go
@@ -115,16 +119,39 @@ def _touching(events: list[dict], t: float, start_set: list[str]) -> tuple[str, 
     return tuple(sorted(now))
 
 
+def about_one_axis(poses: list[RigidTransform]) -> list[RigidTransform]:
+    """Poses of an object on a hinge (a lever) with their turns from the first projected
+    onto one axis: the principal direction of the turns' rotation vectors. The tracking
+    of a box-shaped handle wobbles ±15 degrees about the others, and a finger following it
+    would swing into the faucet beside it."""
+    R0 = poses[0].rotation()
+    vectors = []
+    for X in poses:
+        aa = R0.InvertAndCompose(X.rotation()).ToAngleAxis()
+        vectors.append(aa.angle() * aa.axis())
+    vectors = np.asarray(vectors)
+    if np.linalg.norm(vectors, axis=1).max() < 1e-6:
+        return list(poses)
+    axis = np.linalg.svd(vectors, full_matrices=False)[2][0]
+    return [RigidTransform(R0.multiply(RotationMatrix(AngleAxis(float(v @ axis), axis))),
+                           X.translation()) for v, X in zip(vectors, poses, strict=True)]
+
+
 def object_trajectory(primitive: dict, X_WO_now: RigidTransform, references_now: dict,
-                      references_demo: dict, symmetry: str) -> list[KeyPose]:
+                      references_demo: dict, symmetry: str, hinged: bool = False
+                      ) -> list[KeyPose]:
     """The maintained contact's key poses carried into this scene (see the module
-    docstring); the first is the object's latched pose itself."""
+    docstring); the first is the object's latched pose itself. A `hinged` object's turns
+    are about one axis (`about_one_axis`)."""
     params = primitive["parameters"]
     start = float(primitive["start"])
     demo = [(float(w["time"]), matrix(w["X_WO"])) for w in params.get("waypoints", [])]
     if not demo:
         demo = [(start, matrix(params["X_WO_start"])), (float(primitive["end"]),
                                                         matrix(params["X_WO_end"]))]
+    if hinged:
+        demo = list(zip([t for t, _ in demo], about_one_axis([X for _, X in demo]),
+                        strict=True))
     X_demo0 = demo[0][1]
     X_now0 = _symmetric_match(X_WO_now, X_demo0) if symmetry == "z" else X_WO_now
     anchors = _anchors(params, X_now0, X_demo0, references_now, references_demo)
@@ -207,7 +234,7 @@ class Progress:
     poses: dict = field(default_factory=dict)  # latched object poses
     previous: dict = field(default_factory=dict)  # last PoseEstimates
     environment: tuple = ()  # MeshBody of the reconstructed environment
-    survey: tuple = ()  # environment clouds of the first frames, before it is built
+    survey: tuple = ()  # the first frames' environment views, before it is built
     grasp: Grasp | None = None
     failure: Failure | None = None  # the first
     failures: tuple = ()  # all of them
@@ -380,10 +407,23 @@ class PolicyExecutor(LeafSystem):
                  **{o: e.X_WO for o, e in scene.poses.items()}}
         p = replace(p, poses=poses, previous=dict(scene.poses))
         if not p.environment:
-            # The frames of the survey, fused: each voxel averages them all.
-            cloud = environment_model(Cloud.concatenate(
-                [*p.survey, scene.environment.cloud]), [])
-            files = build_meshes(cloud, self._work, PLANNING_PARTS, trim=TRIM)
+            # The frames of the survey, fused in a signed distance volume: each voxel
+            # averages every camera's every frame, and a camera that sees through a voxel
+            # clears it.
+            views = [v for frame in (*p.survey, scene.views) for v in frame]
+            cloud = environment_model(
+                flatten_supports(tsdf_fuse(views, scene.workspace, TSDF_VOXEL)), [])
+            fixtures = [X.translation() for o, X in poses.items() if o in FIXTURES]
+            boxes = [(np.min(fixtures, axis=0) - FINE_MARGIN,
+                      np.max(fixtures, axis=0) + FINE_MARGIN)] if fixtures else []
+            # The fixtures that move (the lever), as posed: the hole they leave in the
+            # kitchen's surface stays open (they are bodies of their own).
+            fixture_points = np.vstack([np.zeros((0, 3))] + [
+                poses[o].multiply(self._meshes[o].vertices.T).T
+                for o in poses if o in FIXTURES and o not in FIXED and o in self._meshes])
+            files = build_meshes(cloud, self._work, PLANNING_PARTS, trim=TRIM,
+                                 fine_boxes=boxes,
+                                 keep_out=(fixture_points, FIXTURE_CLEARANCE))
             p = replace(p, survey=(), environment=(MeshBody("environment", tuple(
                 str(f) for f in files.parts), RigidTransform(), "world"),))
             p = p.logged(t, f"environment model from {len(cloud.cloud)} points: "
@@ -397,7 +437,7 @@ class PolicyExecutor(LeafSystem):
         if phase == "start" and len(p.survey) < SURVEY_FRAMES - 1:
             # Still, the robot looks at the kitchen a few times (the noise of each frame
             # is its own) before it builds the environment model.
-            return replace(p, survey=(*p.survey, self._scene.Eval(context).environment.cloud))
+            return replace(p, survey=(*p.survey, self._scene.Eval(context).views))
         if phase == "retreat" or phase == "start":
             if phase == "retreat":
                 k += 1
@@ -480,7 +520,7 @@ class PolicyExecutor(LeafSystem):
             return self._fail(context, p, t, "grasp", f"no antipodal, collision-free grasp on the "
                               f"{obj}'s mesh at its contact locations")
         follow = object_trajectory(maintain, X_WO, self._refs_now(p), self._demo_refs,
-                                   symmetry) if maintain else []
+                                   symmetry, hinged=not holds_object(obj)) if maintain else []
         # One frame for the whole primitive: the latched pose (turned, for a symmetric
         # object, to the demonstration's angle about its axis).
         X_ref = follow[0].X_WO if follow else X_WO
@@ -517,7 +557,7 @@ class PolicyExecutor(LeafSystem):
         # turned it about a symmetry axis already).
         symmetry = self._policy["objects"][obj]["symmetry"]
         poses = object_trajectory(prim, p.poses[obj], self._refs_now(p), self._demo_refs,
-                                  symmetry)
+                                  symmetry, hinged=not holds_object(obj))
         request = self._request(
             p, t, q_start, kind="follow", poses=tuple(poses), symmetry="none",
             grasps=(grasp,), bodies=self._bodies(

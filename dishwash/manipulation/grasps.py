@@ -241,7 +241,7 @@ def push_contacts(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, push_O
     to it without touching the mesh before it arrives. The push may land up to 1.6 cm to
     either side of the location, on the same face (the fingers are wider than a lever's
     handle, and a finger beside the handle can meet the faucet). Best first: at the location,
-    approaching from above."""
+    approaching from above; then the best of each other offset in turn."""
     query = MeshQuery(mesh)
     d = np.asarray(push_O, float)
     d /= max(np.linalg.norm(d), 1e-12)
@@ -269,5 +269,13 @@ def push_contacts(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, push_O
             if query.distance(path).min() < FINGER_CLEARANCE:
                 continue
             score = float(a @ down_O) - 20.0 * np.hypot(du, dv)
-            out.append(Grasp(X_OG, 0.0, score, push=True))
-    return sorted(out, key=lambda g: -g.score)[:limit]
+            out.append(((du, dv), Grasp(X_OG, 0.0, score, push=True)))
+    # Round the offsets in turn, each one's best approach first: beside a faucet's column
+    # the location itself may leave no room for the fingers while 8 mm to one side does.
+    by_offset: dict = {}
+    for offset, g in sorted(out, key=lambda item: -item[1].score):
+        by_offset.setdefault(offset, []).append(g)
+    queues = sorted(by_offset.values(), key=lambda q: -q[0].score)
+    ranked = [q[i] for i in range(max(map(len, queues), default=0)) for q in queues
+              if i < len(q)]
+    return ranked[:limit]

@@ -152,7 +152,8 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
             if not strict.config_free(r.q[0]):  # the coarse convex parts cap a bowl's opening,
                 reasons.append("the approach meets the object")  # so only before it
                 continue
-            follow = [k.X_WO.multiply(X_OG) for k in proposal.poses[1:]]
+            follow = _sliding([k.X_WO.multiply(X_OG) for k in proposal.poses[1:]], X_WG,
+                              grasp.push)
             if follow:
                 # carried, the object is in the hand, not where it stood
                 carry = models.get(tuple(b for b in _without_held(request.bodies)
@@ -173,6 +174,15 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
     why = "; ".join(f"{n}× {r}" for r, n in counts.most_common(3)) or "no proposal"
     return IkPlan(request.step, failure=f"motion planning: no proposal reaches {request.label} "
                   f"({tried} tried: {why})", tried=tried)
+
+
+def _sliding(tcp_poses: list, X_start: RigidTransform, push: bool) -> list:
+    """A push slides on the surface: the tcp follows the point it pushes and keeps its
+    start orientation (turned with a lever that tips 35 degrees, the hand would swing into
+    the faucet's spout). A grasp holds: the poses as they are."""
+    if not push:
+        return tcp_poses
+    return [RigidTransform(X_start.rotation(), X.translation()) for X in tcp_poses]
 
 
 def _dense(key_poses, X_OG: RigidTransform, step: float = 0.03, turn: float = 0.15):
@@ -220,6 +230,7 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
     for n, proposal in enumerate(proposals[:MAX_TRIES]):
         X_OG = proposal.grip().multiply(grasp.X_OG)
         poses, air = _dense(proposal.poses, X_OG)
+        poses = _sliding(poses, poses[0], grasp.push)
         q, why = _follow_ik(models, model, poses, request.q_start, rng)
         if q is not None:
             return IkPlan(request.step, q, grasp, tried=n + 1, air=tuple(air))

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import open3d as o3d
 import trimesh
@@ -21,9 +22,10 @@ from pydrake.math import RigidTransform
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.sensors import ImageDepth16U, ImageRgba8U
+from scipy.spatial import cKDTree
 
 from dishwash.recording.format import CameraInfo
-from dishwash.vision.fusion import Cloud, Workspace, fuse
+from dishwash.vision.fusion import Cloud, Workspace, fuse, pixels_W
 from dishwash.vision.models import Model, environment_model
 from dishwash.vision.object_clouds import object_clouds
 from dishwash.vision.pose import PoseEstimate, estimate_pose
@@ -36,6 +38,12 @@ MODEL_POINTS = 3000
 OBJECT_CLEARANCE = 0.035  # m of the scene around each object left out of the environment
 # (an object's edge pixels that the segmenter missed would stand beside it as kitchen, just
 # where the fingers go)
+# The kitchen's own parts: the hand pushes the lever 1.4 cm beside the faucet's column and
+# under its spout, and a hole that wide round it would be filled by the surface
+# reconstruction with a guess where the fingers go.
+FIXTURES = ("lever", "outlet")
+FIXTURE_CLEARANCE = 0.012
+MASK_GROWTH = 2  # px
 MIN_POINTS = 30  # an object seen with fewer points is not seen
 PRIOR_SLACK = 0.03  # fitness a pose near the prior may give up to a global estimate
 
@@ -116,6 +124,10 @@ class SceneObservation:
     clouds: dict = field(default_factory=dict)  # name -> Cloud
     environment: Model | None = None
     missing: dict = field(default_factory=dict)  # name -> why
+    # Each camera's (depth in m, K, X_WC, rgb) with the robot's and the objects' pixels at
+    # depth 0: the environment as this frame sees it, for fusing many frames (`tsdf_fuse`).
+    views: tuple = ()
+    workspace: Workspace = field(default_factory=Workspace)
 
 
 def perceive(views: dict[str, tuple[np.ndarray, np.ndarray]], cameras: list[CameraInfo],
@@ -143,9 +155,6 @@ def perceive(views: dict[str, tuple[np.ndarray, np.ndarray]], cameras: list[Came
     scene = fuse([(depths[c.name], c.K, c.X_WC, views[c.name][0], None, 2) for c in cameras],
                  workspace, voxel=0.01)
     scene = Cloud(scene.points[~robot_near(scene.points)], scene.colors[~robot_near(scene.points)])
-    environment = environment_model(flatten_supports(scene),
-                                    [c for c in clouds.values() if len(c)],
-                                    clearance=OBJECT_CLEARANCE)
     poses, missing = {}, {}
     for name, model in models.items():
         cloud = clouds.get(name, Cloud())
@@ -157,7 +166,46 @@ def perceive(views: dict[str, tuple[np.ndarray, np.ndarray]], cameras: list[Came
             missing[name] = f"{prompts[name]!r} could not be posed (fitness {est.fitness:.2f})"
             continue
         poses[name] = est
-    return SceneObservation(time, poses, clouds, environment, missing)
+    # Each object as seen, and as posed (its model covers what the segmentation missed).
+    objects = []
+    for name, cloud in clouds.items():
+        if name in poses:
+            model = models[name]
+            cloud = Cloud.concatenate([cloud, Cloud(
+                poses[name].X_WO.multiply(model.points.T).T, model.colors)])
+        if len(cloud):
+            objects.append((cloud, FIXTURE_CLEARANCE if name in FIXTURES else OBJECT_CLEARANCE))
+    environment = environment_model(flatten_supports(scene), [c for c, _ in objects],
+                                    clearance=[r for _, r in objects])
+    views_env = _environment_views(views, cameras, masks, objects, robot_near)
+    return SceneObservation(time, poses, clouds, environment, missing, views_env, workspace)
+
+
+def _environment_views(views: dict, cameras: list[CameraInfo], masks: dict, objects: list,
+                       robot_near) -> tuple:
+    """Each camera's depth without the pixels on the robot, in any object's segmentation
+    mask (grown by MASK_GROWTH px: a pixel of the lever whose depth came out 3 cm in front
+    of it is still the lever's) or within each (object cloud, clearance) of `objects`."""
+    trees = [(cKDTree(cloud.points), clearance) for cloud, clearance in objects]
+    grow = np.ones((2 * MASK_GROWTH + 1, 2 * MASK_GROWTH + 1), np.uint8)
+    out = []
+    for cam in cameras:
+        rgb, depth = views[cam.name]
+        depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+        segmented = np.zeros(depth.shape, np.uint8)
+        for mask in masks[cam.name].values():
+            segmented |= np.asarray(mask, bool).astype(np.uint8)
+        depth[cv2.dilate(segmented, grow).astype(bool)] = 0.0
+        valid = (depth > 0).ravel()
+        p = pixels_W(depth, cam.K, cam.X_WC)[valid]
+        drop = robot_near(p)
+        for tree, clearance in trees:
+            d, _ = tree.query(p, k=1, distance_upper_bound=clearance)
+            drop |= d <= clearance
+        flat = depth.ravel().copy()
+        flat[np.flatnonzero(valid)[drop]] = 0.0
+        out.append((flat.reshape(depth.shape), cam.K, cam.X_WC, rgb))
+    return tuple(out)
 
 
 def _pose(model: Cloud, cloud: Cloud, previous, prior) -> PoseEstimate:

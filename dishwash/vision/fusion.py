@@ -2,7 +2,8 @@
 intrinsics, transform by its extrinsics into the world frame, fuse, crop to the workspace and
 voxel-downsample, keeping colours.
 
-`deproject` and `fuse` are the algorithm; `PointCloudFusion` is the Drake system around them.
+`deproject` and `fuse` are the algorithm (`tsdf_fuse` for many frames of a still scene);
+`PointCloudFusion` is the Drake system around them.
 """
 
 from __future__ import annotations
@@ -56,6 +57,16 @@ class Workspace:
         return np.all((points >= self.lower) & (points <= self.upper), axis=1)
 
 
+def pixels_W(depth_m: np.ndarray, K: np.ndarray, X_WC: np.ndarray) -> np.ndarray:
+    """Every pixel's point in the world, row-major (H*W x 3): p_W = X_WC (z K^-1 [u, v, 1])."""
+    v, u = np.mgrid[0:depth_m.shape[0], 0:depth_m.shape[1]]
+    z = depth_m.astype(np.float64).ravel()
+    p_C = np.column_stack([(u.ravel() - K[0, 2]) * z / K[0, 0],
+                           (v.ravel() - K[1, 2]) * z / K[1, 1], z])
+    X_WC = np.asarray(X_WC, float)
+    return p_C @ X_WC[:3, :3].T + X_WC[:3, 3]
+
+
 def deproject(depth_m: np.ndarray, K: np.ndarray, X_WC: np.ndarray, rgb: np.ndarray | None = None,
               mask: np.ndarray | None = None, stride: int = 1,
               max_depth: float = 4.0) -> Cloud:
@@ -87,6 +98,33 @@ def fuse(views, workspace: Workspace | None = None, voxel: float = 0.005) -> Clo
     if voxel > 0 and len(cloud):
         cloud = Cloud.from_open3d(cloud.to_open3d().voxel_down_sample(voxel))
     return cloud
+
+
+def tsdf_fuse(views, workspace: Workspace, voxel: float = 0.01,
+              truncation: float = 0.03) -> Cloud:
+    """Fuses many (depth_m, K, X_WC, rgb) views of a still scene into one cloud through a
+    truncated signed distance volume (Open3D): each voxel averages every view's signed
+    distance along its ray, so per-pixel depth noise averages out and a view that sees
+    through a voxel clears what another put there. Pixels with depth 0 (missing, or masked
+    out) are not integrated. The surface points (with the averaged colour) are the result.
+    The volume is a cube on the workspace's lower corner (Open3D's scalable volume gives no
+    surface in the build this project uses)."""
+    lower, upper = np.asarray(workspace.lower, float), np.asarray(workspace.upper, float)
+    length = float((upper - lower).max())
+    volume = o3d.pipelines.integration.UniformTSDFVolume(
+        length=length, resolution=int(np.ceil(length / voxel)), sdf_trunc=truncation,
+        color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8, origin=lower)
+    for depth_m, K, X_WC, rgb in views:
+        h, w = depth_m.shape
+        intrinsic = o3d.camera.PinholeCameraIntrinsic(w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+        image = o3d.geometry.RGBDImage.create_from_color_and_depth(
+            o3d.geometry.Image(np.ascontiguousarray(rgb[:, :, :3], dtype=np.uint8)),
+            o3d.geometry.Image(np.ascontiguousarray(depth_m, dtype=np.float32)),
+            depth_scale=1.0, depth_trunc=4.0, convert_rgb_to_intensity=False)
+        volume.integrate(image, intrinsic, np.linalg.inv(np.asarray(X_WC, float)))
+    cloud = Cloud.from_open3d(volume.extract_point_cloud())
+    keep = workspace.contains(cloud.points)
+    return Cloud(cloud.points[keep], cloud.colors[keep])
 
 
 def depth_image_to_metres(image: ImageDepth32F) -> np.ndarray:

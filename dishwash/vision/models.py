@@ -89,6 +89,9 @@ ENVIRONMENT_PARTS = Decomposition(threshold=0.05, max_parts=64, max_faces=4000, 
 # room the hand needs at the lever); about 45 s, once per run.
 PLANNING_PARTS = Decomposition(threshold=0.03, max_parts=128, max_faces=6000, preprocess=50,
                                resolution=1000, smooth=10)
+# Round the faucet (a box of some 45 cm, decomposed on its own): about 30 s.
+FIXTURE_PARTS = Decomposition(threshold=0.04, max_parts=48, max_faces=4000, preprocess=80,
+                              resolution=2000, smooth=10)
 
 
 def decimate(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
@@ -189,16 +192,20 @@ def object_model(name: str, cloud_W: Cloud, voxel: float = 0.0025) -> Model:
     return Model(name, Cloud(p - origin, cloud.colors), RigidTransform(origin))
 
 
-def environment_model(scene_W: Cloud, objects_W: list[Cloud], clearance: float = 0.02,
-                      voxel: float = 0.01) -> Model:
+def environment_model(scene_W: Cloud, objects_W: list[Cloud],
+                      clearance: float | list[float] = 0.02, voxel: float = 0.01) -> Model:
     """The scene without the prompted objects' points (nor anything within `clearance` of
-    them), downsampled and outliers removed, in the world frame."""
+    them: one distance for all, or one per object), downsampled and outliers removed, in the
+    world frame."""
     scene = Cloud.from_open3d(scene_W.to_open3d().voxel_down_sample(voxel))
-    objects = Cloud.concatenate(objects_W)
-    if len(objects) and len(scene):
-        d, _ = cKDTree(objects.points).query(scene.points, k=1)
-        scene = Cloud(scene.points[d > clearance], scene.colors[d > clearance])
-    return Model("environment", remove_outliers(scene), RigidTransform(), static=True)
+    clearances = np.broadcast_to(np.asarray(clearance, float), (len(objects_W),))
+    keep = np.ones(len(scene), bool)
+    for cloud, c in zip(objects_W, clearances, strict=True):
+        if len(cloud) and len(scene):
+            d, _ = cKDTree(cloud.points).query(scene.points, k=1, distance_upper_bound=c)
+            keep &= d > c
+    return Model("environment", remove_outliers(Cloud(scene.points[keep], scene.colors[keep])),
+                 RigidTransform(), static=True)
 
 
 def trim_unsupported(mesh: trimesh.Trimesh, cloud: Cloud, distance: float) -> trimesh.Trimesh:
@@ -212,19 +219,51 @@ def trim_unsupported(mesh: trimesh.Trimesh, cloud: Cloud, distance: float) -> tr
     return out
 
 
+def convex_parts_near(mesh: trimesh.Trimesh, boxes, settings: Decomposition,
+                      fine: Decomposition) -> list[trimesh.Trimesh]:
+    """CoACD on the faces inside the (lower, upper) `boxes` at the `fine` settings and on
+    the rest at `settings`. CoACD scales its mesh to a unit box, so its voxels and its
+    concavity allowance grow with the kitchen: decomposed on its own, a box round the faucet
+    keeps 1.4 cm gaps (its column, the lever beside it) that the whole kitchen's would fill."""
+    centres = mesh.triangles_center
+    inside = np.zeros(len(centres), bool)
+    for lower, upper in boxes:
+        inside |= np.all((centres >= lower) & (centres <= upper), axis=1)
+    parts = []
+    for faces, which in ((np.flatnonzero(inside), fine), (np.flatnonzero(~inside), settings)):
+        if len(faces) >= 4:
+            parts += convex_parts(mesh.submesh([faces], append=True), which)
+    return parts
+
+
+def cut_out(mesh: trimesh.Trimesh, points: np.ndarray, distance: float) -> trimesh.Trimesh:
+    """The mesh without the faces within `distance` of the points: where an object was
+    left out of a scene, the surface reconstruction closes the hole with a guess."""
+    if not len(points):
+        return mesh
+    d, _ = cKDTree(points).query(mesh.triangles_center, k=1, distance_upper_bound=distance)
+    out = mesh.submesh([np.flatnonzero(d > distance)], append=True)
+    out.remove_unreferenced_vertices()
+    return out
+
+
 def build_meshes(model: Model, out: Path,
                  environment_parts: Decomposition = ENVIRONMENT_PARTS,
-                 trim: float = 0.0) -> ModelFiles:
+                 trim: float = 0.0, fine_boxes=(), keep_out=None) -> ModelFiles:
     """Poisson mesh, CoACD parts and the SDF of one model, written into `out`; for the
     environment, with `trim` > 0, the faces farther than that from its cloud removed
-    first."""
+    first, so are those within `keep_out` = (points, distance) of the points, and the
+    faces in `fine_boxes` ((lower, upper) corners) are decomposed finely on their own."""
     if model.static:
         mesh = poisson_mesh(model.cloud, depth=8, normal_radius=0.03,
                             camera_side=np.array([0.0, 0.0, 3.0]))
         if trim > 0:
             mesh = trim_unsupported(mesh, model.cloud, trim)
-        return write_model(model.name, mesh, convex_parts(mesh, environment_parts), out,
-                           static=True)
+        if keep_out is not None:
+            mesh = cut_out(mesh, *keep_out)
+        parts = (convex_parts_near(mesh, fine_boxes, environment_parts, FIXTURE_PARTS)
+                 if len(fine_boxes) else convex_parts(mesh, environment_parts))
+        return write_model(model.name, mesh, parts, out, static=True)
     mesh = poisson_mesh(model.cloud, depth=7, normal_radius=0.01)
     return write_model(model.name, mesh, convex_parts(mesh, OBJECT_PARTS), out)
 
