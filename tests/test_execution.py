@@ -201,3 +201,32 @@ def test_a_missing_object_ends_the_run_with_a_pose_estimation_failure(tmp_path):
     assert status.failure.kind == "pose_estimation"
     assert "a blue bowl" in status.failure.message and status.failure.step == \
         "make_contact bowl"
+
+
+def test_a_failure_with_the_dish_in_the_hand_lets_go_before_backing_out(tmp_path):
+    """Backing out while the fingers open would carry the dish off (and score a pick the
+    policy never made): the recovery opens the hand where it is, then retreats; a hand that
+    closed on nothing backs out closed."""
+    policy, root = _tiny_policy(tmp_path)
+    policy["primitives"].append({**policy["primitives"][0], "start": 2.0, "end": 3.0})
+    executor = PolicyExecutor(policy, root, q_home=Q_READY, work_dir=tmp_path / "work")
+    context = executor.CreateDefaultContext()
+    executor.GetInputPort("fr3.position_measured").FixValue(context, Q_READY)
+    hand = executor.GetInputPort("hand.state_measured").FixValue(context, [0.02, 0.0])
+    grasp = grasps_at(trimesh.creation.box([0.05, 0.05, 0.05]), [0.025, 0, 0.0],
+                      RigidTransform())[0]
+    holding = Progress(primitive=0, phase="follow", step=4, grasp=grasp)
+    p = executor._fail(context, holding, 1.0, "motion_planning", "no proposal carries it")
+    assert p.phase == "recover" and p.request.kind == "hold"
+    assert p.request.opening == pytest.approx(grasp.opening)
+    assert p.failure.kind == "motion_planning" and p.primitive == 0
+    p = executor._next(context, p, 2.2, Q_READY)
+    assert p.phase == "retreat" and p.request.kind == "move" and p.request.retreat > 0
+    # closed on nothing: the fingers may be beside the dish; back out closed
+    hand.GetMutableData().set_value([0.0, 0.0])
+    p = executor._fail(context, holding, 1.0, "grasp", "the hand closed on nothing")
+    assert p.phase == "retreat" and p.request.kind == "move" and p.request.opening == 0.0
+    # with the hand open (it was reaching), straight back
+    reaching = Progress(primitive=0, phase="reach", step=2, grasp=None)
+    p = executor._fail(context, reaching, 1.0, "motion_planning", "no proposal reaches it")
+    assert p.phase == "retreat" and p.request.kind == "move"

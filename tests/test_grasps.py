@@ -205,7 +205,7 @@ def test_diverse_puts_distinct_approaches_first():
     assert diverse([]) == []
 
 
-@pytest.mark.parametrize("width, opening", [(0.005, 0.03), (0.018, 0.043),
+@pytest.mark.parametrize("width, opening", [(0.005, 0.055), (0.018, 0.068),
                                             (MAX_WIDTH, HAND_MAX_OPENING)])
 def test_opening_leaves_room_but_not_more_than_the_hand(width, opening):
     g = Grasp(RigidTransform(), width, 0.0)

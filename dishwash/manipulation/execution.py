@@ -228,7 +228,7 @@ class Progress:
     """The executor's state."""
 
     primitive: int = 0
-    phase: str = "start"  # start, reach, close, follow, open, retreat, done, failed
+    phase: str = "start"  # start, reach, close, follow, open, retreat, recover, done, failed
     step: int = 0
     request: PlanRequest = field(default_factory=PlanRequest)
     poses: dict = field(default_factory=dict)  # latched object poses
@@ -324,16 +324,34 @@ class PolicyExecutor(LeafSystem):
                     failure=p.failure or failure, failures=(*p.failures, failure))
         following = [j for j in range(p.primitive + 1, len(self.primitives))
                      if self.primitives[j]["type"] == "make_contact"]
-        recovering = p.request.label == "recover"
+        recovering = p.request.label.startswith("recover")
         q_now = np.asarray(self._q.Eval(context), float)
         if following and not recovering:
-            request = self._request(p, t, q_now, kind="move", retreat=RETREAT,
-                                    q_goal=self._q_home, bodies=p.environment,
-                                    opening=self._release(p), label="recover")
-            return replace(p, phase="retreat", primitive=following[0] - 1, step=p.step + 1,
-                           request=request, grasp=None)
+            p = replace(p, primitive=following[0] - 1)
+            if p.phase in ("close", "follow") and p.grasp is not None and not p.grasp.push:
+                if float(self._hand.Eval(context)[0]) < MIN_OPENING:
+                    # Closed on nothing: the fingers may be beside the dish, and opening
+                    # them would throw it. Back out closed.
+                    return self._recover(p, t, q_now, opening=0.0)
+                # The hand is closed on the dish: it lets go where it is first (backing out
+                # with the fingers opening would carry the dish off with it).
+                request = self._request(p, t, q_now, kind="hold", opening=self._release(p),
+                                        force=GRASP_FORCE, min_duration=CLOSE_TIME,
+                                        label="recover: let go")
+                return replace(p, phase="recover", step=p.step + 1, request=request)
+            return self._recover(p, t, q_now)
         return replace(p, phase="failed", request=replace(
             p.request, kind="hold", step=p.step + 1, start_time=t, label="failed"))
+
+    def _recover(self, p: Progress, t: float, q_now: np.ndarray,
+                 opening: float | None = None) -> Progress:
+        """Back along the approach, then home (the hand at `opening`, or as it opened to
+        grasp); the next object's primitives follow."""
+        request = self._request(p, t, q_now, kind="move", retreat=RETREAT,
+                                q_goal=self._q_home, bodies=p.environment,
+                                opening=self._release(p) if opening is None else opening,
+                                label="recover")
+        return replace(p, phase="retreat", step=p.step + 1, request=request, grasp=None)
 
     def _update(self, context, state) -> None:
         p = self._progress(context)
@@ -463,6 +481,11 @@ class PolicyExecutor(LeafSystem):
                                     label=f"close on the {prims[k]['object']}")
             plan = self._plan.Eval(context)
             grasp = getattr(plan, "grasp", None)
+            if grasp is not None:
+                X_WG = p.request.poses[0].X_WO.multiply(grasp.X_OG)
+                p = p.logged(t, f"grasp on the {prims[k]['object']}: {grasp.width * 1000:.0f} "
+                             f"mm wide at {np.round(X_WG.translation(), 3).tolist()}, "
+                             f"approach {np.round(X_WG.rotation().col(2), 2).tolist()}")
             return replace(p, phase="close", step=p.step + 1, request=request, grasp=grasp)
         if phase == "close":
             opening = float(self._hand.Eval(context)[0])
@@ -482,6 +505,8 @@ class PolicyExecutor(LeafSystem):
             return replace(p, phase="open", primitive=k + 1 if k + 1 < len(prims) and
                            prims[k + 1]["type"] == "break_contact" else k, step=p.step + 1,
                            request=request)
+        if phase == "recover":
+            return self._recover(p, t, q_end)
         if phase == "open":
             request = self._request(p, t, q_end, kind="move", retreat=RETREAT,
                                     q_goal=self._q_home, bodies=self._bodies(p, {}),

@@ -27,7 +27,9 @@ APPROACH = 0.06  # m: the fingers slide in from this far back
 FINGER_CLEARANCE = 0.003  # m between the open fingers and the mesh while they slide in
 TIP = 0.02  # m from the tcp to the fingertips along the approach
 TIP_HEIGHT = 0.035  # m above the object's base the fingertips should stay
-APPROACH_SPARE = 0.025  # m the hand opens wider than the grasp's width to slide in
+# m the hand opens wider than the grasp's width to slide in: each finger 2.5 cm clear of
+# its side, enough to pass a flaring bowl's rim that the reconstructed model puts 5 mm in
+APPROACH_SPARE = 0.05
 
 
 @dataclass(frozen=True)
@@ -39,9 +41,9 @@ class Grasp:
 
     @property
     def opening(self) -> float:
-        """How far the hand opens to slide in: the width and some room, not all the way (a
-        lever beside the faucet's spout leaves no room for a wide-open finger); a push keeps
-        the hand closed."""
+        """How far the hand opens to slide in: the width and some room, not all the way
+        (the other finger would sweep what stands beside the dish); a push keeps the hand
+        closed."""
         return 0.0 if self.push else approach_opening(self.width)
 
     def approach(self, X_WG: RigidTransform) -> list[RigidTransform]:

@@ -36,6 +36,7 @@ MAX_TRIES = 60  # (proposal, grasp) pairs tried for one reach
 GRASPS_PER_PROPOSAL = 4  # the best grasps tried with each proposal
 MAX_JUMP = 0.5  # rad between successive IK answers of a carried path before RRT joins them
 PADDING = 0.003  # m kept between the robot and the reconstructed kitchen
+KINEMATIC_RETRIES = 4  # more random seeds for a single pose whose first answer collides
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,11 +74,19 @@ class _Models:
 def _solve_path(models: _Models, model, poses: list, q_seed, rng, **kw):
     """IK along `poses` on the robot alone first (fast, and it converges where the
     distance constraints to a hundred convex parts often do not), kept if every answer is
-    clear of the kitchen in `model`; otherwise IK with the distance constraints."""
+    clear of the kitchen in `model` (for one pose, from a few more random seeds too);
+    otherwise IK with the distance constraints."""
     kinematic = models.get((), (), model.opening)
-    r = solve_ik_path(kinematic, poses, q_seed, rng=rng, **kw)
-    if r.success and all(model.config_free(q) for q in r.q):
-        return r
+    # The arm has one joint to spare: from other starts the same tcp pose is reached with
+    # the elbow elsewhere, which may be clear where the first answer was not.
+    seeds = [q_seed, *rng.uniform(kinematic.lower, kinematic.upper,
+                                  size=(KINEMATIC_RETRIES if len(poses) == 1 else 0, 7))]
+    for seed in seeds:
+        r = solve_ik_path(kinematic, poses, seed, rng=rng, **kw)
+        if not r.success:
+            break  # the tcp pose itself is out of reach: other seeds found none either
+        if all(model.config_free(q) for q in r.q):
+            return r
     return solve_ik_path(model, poses, q_seed, rng=rng, **kw)
 
 
