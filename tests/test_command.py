@@ -12,8 +12,18 @@ from dishwash.manipulation.command import (
     limit_violations,
 )
 from dishwash.manipulation.messages import TimedTrajectory
-from dishwash.manipulation.retiming import JointPath, ToppraRetimer, path_through, retime
+from dishwash.manipulation.retiming import (
+    TRACKING_ERROR,
+    JointPath,
+    ToppraRetimer,
+    path_through,
+    retime,
+    tracking_acceleration_limits,
+)
 from dishwash.world.fr3 import ACCELERATION_LIMIT, JERK_LIMIT, Q_READY
+from dishwash.world.station import make_sim_station
+
+from conftest import small
 
 LIMITS = fr3_rate_limits()
 
@@ -187,3 +197,38 @@ def test_franka_pd_command_ports_initial_state_and_no_feedthrough():
     assert context.get_discrete_state(0).size() == 21
     with pytest.raises(ValueError, match="q0"):
         FrankaPdCommand(np.zeros(6))
+
+
+def _lag_on_the_station(acceleration_limits) -> float:
+    """The sim station's PD arm following one retimed move: the largest gap (rad) between
+    the commanded and the measured joint positions."""
+    builder = DiagramBuilder()
+    station = builder.AddSystem(make_sim_station(scenario=small("lab", cameras=1, width=32,
+                                                                height=24)))
+    retimer = builder.AddSystem(ToppraRetimer(acceleration_limits=acceleration_limits))
+    command = builder.AddSystem(FrankaPdCommand(Q_READY))
+    builder.Connect(retimer.GetOutputPort("trajectory"), command.GetInputPort("trajectory"))
+    for port in ("fr3.position", "fr3.velocity", "hand.position", "hand.force_limit"):
+        builder.Connect(command.GetOutputPort(port), station.GetInputPort(port))
+    commanded = LogVectorOutput(command.GetOutputPort("fr3.position"), builder, 0.01)
+    measured = LogVectorOutput(station.GetOutputPort("fr3.position_measured"), builder, 0.01)
+    builder.ExportInput(retimer.GetInputPort("path"), "path")
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    move = np.array([Q_READY, Q_READY + [0.8, 0.5, 0.0, -0.5, 0.0, 0.4, 0.0]])
+    diagram.GetInputPort("path").FixValue(context, JointPath(step=1, start_time=0.1,
+                                                             waypoints=move))
+    message = retimer.GetOutputPort("trajectory").Eval(retimer.GetMyContextFromRoot(context))
+    Simulator(diagram, context).AdvanceTo(0.1 + message.duration)
+    q_c, q_m = commanded.FindLog(context).data(), measured.FindLog(context).data()
+    return float(np.max(np.abs(q_c - q_m)))
+
+
+def test_at_the_tracking_limits_the_pd_arm_keeps_up_with_its_command():
+    """Polymetis' gains are soft: at libfranka's accelerations the shoulder lags its command
+    by a tenth of a radian and more (the hand sweeps centimetres off the planned path); at
+    `tracking_acceleration_limits` it stays within about the error they are set for."""
+    assert _lag_on_the_station(tracking_acceleration_limits()) < 2 * TRACKING_ERROR
+    assert _lag_on_the_station(ACCELERATION_LIMIT) > 0.1
+    limits = tracking_acceleration_limits()
+    assert (limits <= ACCELERATION_LIMIT).all() and limits[1] < limits[6]

@@ -52,7 +52,10 @@ CLOSE_TIME = 1.2  # s for the fingers to close (or open) and settle
 GRASP_FORCE = 40.0  # N
 RETREAT = 0.08  # m back along the approach after letting go
 SETTLE = 0.3  # s after a motion's end before the next step
+SETTLE_TOLERANCE = 0.005  # rad: the arm is where its motion ended
+SETTLE_TIMEOUT = 3.0  # s after a motion's end
 GRASPS_PER_LOCATION = 12
+PUSHES_PER_LOCATION = 24  # one or two approaches at each spot on the pushed face
 MIN_OPENING = 0.003  # m: a hand closed further than this holds nothing
 
 
@@ -371,7 +374,13 @@ class PolicyExecutor(LeafSystem):
             return False
         if traj.failure is not None:
             return traj.failure
-        return t >= traj.start_time + traj.duration + SETTLE
+        end = traj.start_time + traj.duration
+        if t < end + SETTLE:
+            return False
+        # The PD-controlled arm lags its command: the next step starts from where it is
+        # once it has caught up (or after SETTLE_TIMEOUT, from where it got to).
+        lag = np.max(np.abs(np.asarray(self._q.Eval(context)) - traj.q(end)))
+        return lag <= SETTLE_TOLERANCE or t >= end + SETTLE_TIMEOUT
 
     def _request(self, p: Progress, t: float, q_start, **kw) -> PlanRequest:
         return PlanRequest(step=p.step + 1, start_time=t, q_start=np.asarray(q_start, float),
@@ -540,7 +549,7 @@ class PolicyExecutor(LeafSystem):
                 found = grasps_at(self._meshes[obj], c, X_WO)
             else:
                 found = push_contacts(self._meshes[obj], c, X_WO, push_direction(maintain, c))
-            grasps += found[:GRASPS_PER_LOCATION]
+            grasps += found[:GRASPS_PER_LOCATION if holds_object(obj) else PUSHES_PER_LOCATION]
         if not grasps:
             return self._fail(context, p, t, "grasp", f"no antipodal, collision-free grasp on the "
                               f"{obj}'s mesh at its contact locations")

@@ -12,14 +12,18 @@ surface is to the fingers, and how near the grasp is to the demonstrated locatio
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
 import trimesh
+from pydrake.geometry import Box, SceneGraph
 from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import MultibodyPlant
 
-from dishwash.world.fr3 import HAND_MAX_OPENING
+from dishwash.world.fr3 import FINGER_JOINTS, HAND_MAX_OPENING, HAND_URDF
 
 MAX_WIDTH = HAND_MAX_OPENING - 0.015  # m: what the open hand closes on with room to spare
 ANTIPODAL = np.cos(np.radians(35.0))  # the normals within 35 degrees of the closing axis
@@ -105,14 +109,46 @@ def _directions(n: int) -> np.ndarray:
     return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
 
 
+@functools.cache
+def _finger_boxes(opening: float) -> tuple:
+    """The fingers' collision boxes at `opening` as (X_TB, size), in the tcp frame T, from
+    the hand's model (its fingers bend 45 degrees: the links above the pads stand 3-5 cm
+    to the side of them along the tcp's x)."""
+    plant = MultibodyPlant(0.0)
+    scene_graph = SceneGraph()
+    plant.RegisterAsSourceForSceneGraph(scene_graph)
+    Parser(plant).AddModels(str(HAND_URDF))
+    plant.Finalize()
+    context = plant.CreateDefaultContext()
+    for name in FINGER_JOINTS:
+        plant.GetJointByName(name).set_translation(context, opening / 2)
+    inspector = scene_graph.model_inspector()
+    X_WT = plant.GetFrameByName("tcp").CalcPoseInWorld(context)
+    out = []
+    for name in ("fr3_leftfinger", "fr3_rightfinger"):
+        body = plant.GetBodyByName(name)
+        X_TB = X_WT.InvertAndCompose(plant.EvalBodyPoseInWorld(context, body))
+        for g in plant.GetCollisionGeometriesForBody(body):
+            shape = inspector.GetShape(g)
+            if isinstance(shape, Box):
+                out.append((X_TB.multiply(inspector.GetPoseInFrame(g)),
+                            np.array([shape.width(), shape.depth(), shape.height()])))
+    return tuple(out)
+
+
+def _box_points(X: RigidTransform, size: np.ndarray) -> np.ndarray:
+    """Points through a box on a grid about 1 cm apart (and on its faces), in the frame X
+    is in."""
+    g = [np.linspace(-h, h, max(2, int(np.ceil(2 * h / 0.01)) + 1)) for h in size / 2]
+    x, y, z = np.meshgrid(*g)
+    return X.multiply(np.column_stack([x.ravel(), y.ravel(), z.ravel()]).T).T
+
+
 def _finger_points(opening: float) -> np.ndarray:
-    """Sample points of the open fingers' pads and distal links, in the tcp frame."""
-    x, z = np.meshgrid(np.linspace(-0.01, 0.01, 3), np.linspace(-0.05, 0.015, 8))
-    pts = []
-    for side in (-1, 1):
-        y = side * (opening / 2 + 0.003)
-        pts.append(np.column_stack([x.ravel(), np.full(x.size, y), z.ravel()]))
-    return np.vstack(pts)
+    """Sample points of the open fingers' links (pads and the bent links above them), in
+    the tcp frame."""
+    return np.vstack([_box_points(X, size) for X, size in
+                      _finger_boxes(round(float(opening), 4))])
 
 
 def antipodal_pair(query: MeshQuery, point: np.ndarray, axis: np.ndarray,
@@ -213,9 +249,7 @@ PRESS = 0.004  # m a push aims past the surface, so that the finger presses on i
 
 def _closed_finger_points() -> np.ndarray:
     """Sample points of the closed fingers (tcp frame)."""
-    x, y, z = np.meshgrid(np.linspace(-PAD_HALF_WIDTH, PAD_HALF_WIDTH, 3),
-                          np.linspace(-0.012, 0.012, 3), np.linspace(-0.05, 0.015, 8))
-    return np.column_stack([x.ravel(), y.ravel(), z.ravel()])
+    return _finger_points(0.0)
 
 
 def push_point(mesh: trimesh.Trimesh, p: np.ndarray, d: np.ndarray,
@@ -240,10 +274,11 @@ def push_contacts(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, push_O
     beside its spout leaves no room to pinch it). `push_O` is the direction the contact
     location moved in the demonstration (object frame): the closed fingers' front goes on
     the surface on the side it was pushed from, facing along the push, and slides in square
-    to it without touching the mesh before it arrives. The push may land up to 1.6 cm to
-    either side of the location, on the same face (the fingers are wider than a lever's
-    handle, and a finger beside the handle can meet the faucet). Best first: at the location,
-    approaching from above; then the best of each other offset in turn."""
+    to it without touching the mesh before it arrives. The push may land up to 1.8 cm to
+    either side of the location, on the same face or up to 4 mm beyond its edge (the fingers
+    are wider than a lever's handle, and a finger beside the handle can meet the faucet).
+    Best first: at the location, approaching from above; then the best of each other offset
+    in turn."""
     query = MeshQuery(mesh)
     d = np.asarray(push_O, float)
     d /= max(np.linalg.norm(d), 1e-12)
@@ -254,7 +289,7 @@ def push_contacts(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, push_O
     v = np.cross(n, u)
     fingers = _closed_finger_points()
     out = []
-    for du, dv in [(0, 0)] + [(a * s, b * s) for s in (0.008, 0.016)
+    for du, dv in [(0, 0)] + [(a * s, b * s) for s in (0.006, 0.012, 0.018)
                               for a, b in ((1, 0), (-1, 0), (0, 1), (0, -1))]:
         p = np.asarray(contact_O, float) + du * u + dv * v
         c = push_point(mesh, p, d)
@@ -273,7 +308,7 @@ def push_contacts(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, push_O
             score = float(a @ down_O) - 20.0 * np.hypot(du, dv)
             out.append(((du, dv), Grasp(X_OG, 0.0, score, push=True)))
     # Round the offsets in turn, each one's best approach first: beside a faucet's column
-    # the location itself may leave no room for the fingers while 8 mm to one side does.
+    # the location itself may leave no room for the fingers while 1 cm to one side does.
     by_offset: dict = {}
     for offset, g in sorted(out, key=lambda item: -item[1].score):
         by_offset.setdefault(offset, []).append(g)

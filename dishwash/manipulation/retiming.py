@@ -27,7 +27,14 @@ from pydrake.systems.framework import LeafSystem
 from pydrake.trajectories import PathParameterizedTrajectory, PiecewisePolynomial, Trajectory
 
 from dishwash.manipulation.messages import StepMemo, TimedTrajectory
-from dishwash.world.fr3 import ACCELERATION_LIMIT, joint_limits, make_control_plant
+from dishwash.world.fr3 import (
+    ACCELERATION_LIMIT,
+    FR3_JOINTS,
+    KQ,
+    Q_READY,
+    joint_limits,
+    make_control_plant,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -35,6 +42,7 @@ logger = logging.getLogger(__name__)
 UNIFORM_GRIDS = (100, 200, 400)
 #: The fraction of the limits Toppra plans to.
 MARGIN = 0.95
+TRACKING_ERROR = 0.02  # rad a joint may lag its command (see tracking_acceleration_limits)
 #: How long a path that does not move is held (one 1 kHz tick), unless min_duration is longer.
 HOLD_DURATION = 1e-3
 _JUMP_TOLERANCE = 1e-6  # relative jump of a derivative at a break that counts
@@ -329,6 +337,20 @@ class ToppraRetimer(LeafSystem):
         output.set_value(self._memo.get(key, lambda: retime_joint_path(
             path, velocity_limits=self._v_max, acceleration_limits=self._a_max,
             margin=self._margin)))
+
+
+def tracking_acceleration_limits(error: float = TRACKING_ERROR) -> np.ndarray:
+    """Per-joint accelerations (rad/s^2) at which the arm under the station's joint PD
+    control (Polymetis' gains, FACTS.md; gravity compensated) lags its command by at most
+    `error` rad: a PD joint lags by about M_ii q'' / Kq_i, with the mass matrix at the ready
+    configuration. At libfranka's 10 rad/s^2 the shoulder lags by 0.4 rad, and a reach
+    that is collision-free as planned sweeps the fingers into the dish beside it."""
+    plant, fr3, _ = make_control_plant()
+    context = plant.CreateDefaultContext()
+    plant.SetPositions(context, fr3, Q_READY)
+    start = plant.GetJointByName(FR3_JOINTS[0], fr3).velocity_start()
+    M = np.diag(plant.CalcMassMatrix(context))[start:start + 7]
+    return np.minimum(ACCELERATION_LIMIT, error * KQ / M)
 
 
 def retime_joint_path(path: JointPath, *, velocity_limits, acceleration_limits,

@@ -30,7 +30,7 @@ from dishwash.manipulation.execution import PolicyExecutor, matrix
 from dishwash.manipulation.motion import IkSolver, RrtConnectPlanner
 from dishwash.manipulation.perception import ScenePerception, model_cloud
 from dishwash.manipulation.proposals import PoseProposer
-from dishwash.manipulation.retiming import ToppraRetimer
+from dishwash.manipulation.retiming import ToppraRetimer, tracking_acceleration_limits
 from dishwash.recording.format import CameraInfo
 from dishwash.recording.noise import SensorNoise, calibrated, get_profile
 from dishwash.vision.segmentation import make_segmenter
@@ -108,7 +108,8 @@ def execution_diagram(policy: dict, root: Path, scenario: Scenario, *, segmenter
     proposer = builder.AddNamedSystem("proposer", PoseProposer())
     ik = builder.AddNamedSystem("ik", IkSolver(kitchen.X_WRobotBase, seed))
     rrt = builder.AddNamedSystem("rrt", RrtConnectPlanner(ik.models, seed))
-    retimer = builder.AddNamedSystem("retimer", ToppraRetimer())
+    retimer = builder.AddNamedSystem("retimer", ToppraRetimer(
+        acceleration_limits=tracking_acceleration_limits()))
     command = builder.AddNamedSystem("command", FrankaPdCommand(np.asarray(scenario.q0)))
     monitor = builder.AddNamedSystem("tasks", TaskMonitor(task_for(station)))
     for c in station.camera_names:
