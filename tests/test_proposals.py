@@ -28,9 +28,9 @@ ENV, WATER = ("environment",), ("water",)
 
 def in_stream(p_W) -> bool:
     """The water: a vertical column 1.5 cm in radius round STREAM_XY, from the outlet down
-    to the sink."""
+    to the sink's bottom (0.67 m in the lab)."""
     p = np.asarray(p_W, float).ravel()
-    return bool(np.linalg.norm(p[:2] - STREAM_XY) < STREAM_RADIUS and 0.85 < p[2] < 1.25)
+    return bool(np.linalg.norm(p[:2] - STREAM_XY) < STREAM_RADIUS and 0.67 < p[2] < 1.25)
 
 
 def _with_centre_at(rpy, c_W, centre_O=CENTRE_O) -> RigidTransform:

@@ -52,7 +52,7 @@ CLOSE_TIME = 1.2  # s for the fingers to close (or open) and settle
 GRASP_FORCE = 40.0  # N
 RETREAT = 0.08  # m back along the approach after letting go
 SETTLE = 0.3  # s after a motion's end before the next step
-SETTLE_TOLERANCE = 0.005  # rad: the arm is where its motion ended
+SETTLE_TOLERANCE = 0.01  # rad: the arm is where its motion ended
 SETTLE_TIMEOUT = 3.0  # s after a motion's end
 GRASPS_PER_LOCATION = 12
 PUSHES_PER_LOCATION = 24  # one or two approaches at each spot on the pushed face
@@ -183,12 +183,13 @@ def holds_object(name: str) -> bool:
 
 def push_direction(maintain: dict | None, contact_O) -> np.ndarray:
     """Which way the contact location moved as the demonstration began to push (in the
-    object frame at the start): from the first key pose to the next that moved it 1 cm."""
+    object frame at the start): from the first key pose to the next that moved it 1 cm, the
+    poses turned about one axis (a pushed object is a lever on its hinge)."""
     if maintain is None:
         return np.array([0.0, 0.0, -1.0])
     params = maintain["parameters"]
-    poses = [matrix(w["X_WO"]) for w in params.get("waypoints", [])] or [
-        matrix(params["X_WO_start"]), matrix(params["X_WO_end"])]
+    poses = about_one_axis([matrix(w["X_WO"]) for w in params.get("waypoints", [])] or [
+        matrix(params["X_WO_start"]), matrix(params["X_WO_end"])])
     p = np.asarray(contact_O, float)
     start = poses[0].multiply(p)
     for X in poses[1:]:

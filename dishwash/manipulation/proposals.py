@@ -35,7 +35,7 @@ from dishwash.manipulation.messages import StepMemo, step_key
 TURN_STEPS = 12  # about a symmetry axis: every 30 degrees
 TILTS = np.radians([-10.0, 10.0])  # about the other axes, on the poses in the air
 SCALES = (0.75, 0.6)  # less of the demonstration's turn away from upright, in the air
-DROPS = (0.06, 0.12)  # m lower under the stream (the water still falls on the same spot)
+DROPS = (0.06, 0.12, 0.18)  # m lower under the stream (the water still falls on the same spot)
 
 
 @dataclass(frozen=True)
