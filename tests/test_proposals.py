@@ -235,7 +235,10 @@ def test_pose_proposer_without_poses():
     assert proposer.GetOutputPort("proposals").Eval(context) == (2, [])
 
 
-def test_dropped_proposals_lower_the_dish_under_the_stream_only(demo, proposals):
+def test_dropped_proposals_lower_the_dish_in_the_stream_and_on_the_way_in_and_out(demo,
+                                                                                 proposals):
+    """All of the drop under the stream; on the way from the support to the stream and
+    back, a part of it growing with time; nothing where the dish stands."""
     _, _, out = proposals
     wet = [k.time for k in demo if "water" in k.touching]
     for p in out:
@@ -243,5 +246,9 @@ def test_dropped_proposals_lower_the_dish_under_the_stream_only(demo, proposals)
             continue
         for k, q in zip(demo, p.poses, strict=True):
             dz = k.X_WO.translation()[2] - q.X_WO.translation()[2]
-            lowered = "environment" not in k.touching and wet[0] <= k.time <= wet[-1]
-            assert dz == pytest.approx(p.drop if lowered else 0.0, abs=1e-12)
+            if "environment" in k.touching:
+                assert dz == pytest.approx(0.0, abs=1e-12)
+            elif wet[0] <= k.time <= wet[-1]:
+                assert dz == pytest.approx(p.drop, abs=1e-12)
+            else:
+                assert -1e-12 <= dz <= p.drop + 1e-12

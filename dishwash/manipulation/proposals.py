@@ -123,6 +123,11 @@ def propose(poses: list[KeyPose], symmetry: str, centre_O=(0.0, 0.0, 0.03),
     wet = [k.time for k in poses if "water" in k.touching]
     if tilt and wet:
         variants += [((0.0, 0.0), 1.0, h) for h in DROPS]
+    # the drop ramps in from where the object leaves its support to where the water meets
+    # it, and out again to where it is set down (the way in, under the spout, is as tight)
+    on_support = [k.time for k in poses if "environment" in k.touching]
+    lift = max([t for t in on_support if wet and t < wet[0]], default=None)
+    down = min([t for t in on_support if wet and t > wet[-1]], default=None)
     R_start = poses[0].X_WO.rotation() if poses else RotationMatrix()
     out = []
     for angles, factor, drop in variants:
@@ -131,14 +136,25 @@ def propose(poses: list[KeyPose], symmetry: str, centre_O=(0.0, 0.0, 0.03),
             X = k.X_WO
             if "environment" not in k.touching:  # in the air
                 X = tilted(scaled(X, R_start, factor, centre_O), angles, centre_O)
-                if drop and wet[0] <= k.time <= wet[-1]:
-                    X = RigidTransform(X.rotation(), X.translation() - [0.0, 0.0, drop])
+                if drop:
+                    X = RigidTransform(X.rotation(), X.translation() - [
+                        0.0, 0.0, drop * _drop_fraction(k.time, wet, lift, down)])
             if not keeps_contacts(k, X, stream_xy):
                 break
             new.append(KeyPose(k.time, X, k.touching))
         else:
             out += [Proposal(tuple(new), float(turn), angles, factor, drop) for turn in turns]
     return sorted(out, key=lambda p: p.change)
+
+
+def _drop_fraction(t: float, wet: list, lift: float | None, down: float | None) -> float:
+    """How much of a drop applies at time t: all of it while in the water, ramping from 0
+    at `lift` (None: from the start) and back to 0 at `down` (None: to the end)."""
+    if wet[0] <= t <= wet[-1]:
+        return 1.0
+    if t < wet[0]:
+        return 1.0 if lift is None else float(np.clip((t - lift) / (wet[0] - lift), 0, 1))
+    return 1.0 if down is None else float(np.clip((down - t) / (down - wet[-1]), 0, 1))
 
 
 class PoseProposer(LeafSystem):
