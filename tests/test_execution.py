@@ -114,6 +114,10 @@ def test_a_hinged_objects_turns_are_about_one_axis():
         np.testing.assert_allclose(X.translation(), [0.5, 0.0, 1.0])
     axes = [X.rotation().ToAngleAxis().axis() for X in about_one_axis(tracked)[1:]]
     assert all(abs(v @ axes[0]) > 1 - 1e-9 for v in axes)
+    further = about_one_axis(tracked, 1.15)  # a push goes on past the demonstrated turn
+    for X, Y in zip(about_one_axis(tracked)[1:], further[1:], strict=True):
+        assert Y.rotation().ToAngleAxis().angle() == pytest.approx(
+            1.15 * X.rotation().ToAngleAxis().angle(), rel=1e-6)
     still = [RigidTransform([0.1, 0, 0])] * 3
     assert all(X.IsExactlyEqualTo(still[0]) for X in about_one_axis(still))
 

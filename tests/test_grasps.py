@@ -273,3 +273,16 @@ def test_pushes_try_each_offset_before_another_approach():
     for g in pushes:
         assert g.push and g.opening == 0.0
         np.testing.assert_allclose(g.X_OG.rotation().col(0), [-1.0, 0.0, 0.0], atol=1e-9)
+
+
+def test_an_open_mesh_is_pinched_on_its_local_hull():
+    """A flat handle reconstructed without its underside (a line into it never comes out):
+    closing axes come from the hull round the contact, and the pinch spans the handle."""
+    handle = trimesh.creation.box((0.016, 0.12, 0.006))
+    handle.apply_translation([0.0, 0.0, 0.003])
+    top = handle.submesh([np.flatnonzero(handle.face_normals[:, 2] > -0.5)], append=True)
+    assert not top.is_watertight
+    grasps = grasps_at(top, [0.0, 0.0, 0.006], RigidTransform(), max_offset=0.02)
+    assert grasps
+    assert any(abs(g.X_OG.rotation().col(1)[0]) > 0.9 and g.width == pytest.approx(0.016, abs=2e-3)
+               for g in grasps)

@@ -56,6 +56,7 @@ SETTLE_TOLERANCE = 0.01  # rad: the arm is where its motion ended
 SETTLE_TIMEOUT = 3.0  # s after a motion's end
 GRASPS_PER_LOCATION = 12
 PUSHES_PER_LOCATION = 24  # one or two approaches at each spot on the pushed face
+PUSH_FURTHER = 1.15  # of the demonstrated turn of a pushed lever
 MIN_OPENING = 0.003  # m: a hand closed further than this holds nothing
 
 
@@ -122,11 +123,11 @@ def _touching(events: list[dict], t: float, start_set: list[str]) -> tuple[str, 
     return tuple(sorted(now))
 
 
-def about_one_axis(poses: list[RigidTransform]) -> list[RigidTransform]:
+def about_one_axis(poses: list[RigidTransform], scale: float = 1.0) -> list[RigidTransform]:
     """Poses of an object on a hinge (a lever) with their turns from the first projected
     onto one axis: the principal direction of the turns' rotation vectors. The tracking
     of a box-shaped handle wobbles ±15 degrees about the others, and a finger following it
-    would swing into the faucet beside it."""
+    would swing into the faucet beside it. `scale` multiplies the turns."""
     R0 = poses[0].rotation()
     vectors = []
     for X in poses:
@@ -136,7 +137,7 @@ def about_one_axis(poses: list[RigidTransform]) -> list[RigidTransform]:
     if np.linalg.norm(vectors, axis=1).max() < 1e-6:
         return list(poses)
     axis = np.linalg.svd(vectors, full_matrices=False)[2][0]
-    return [RigidTransform(R0.multiply(RotationMatrix(AngleAxis(float(v @ axis), axis))),
+    return [RigidTransform(R0.multiply(RotationMatrix(AngleAxis(scale * float(v @ axis), axis))),
                            X.translation()) for v, X in zip(vectors, poses, strict=True)]
 
 
@@ -152,9 +153,9 @@ def object_trajectory(primitive: dict, X_WO_now: RigidTransform, references_now:
     if not demo:
         demo = [(start, matrix(params["X_WO_start"])), (float(primitive["end"]),
                                                         matrix(params["X_WO_end"]))]
-    if hinged:
-        demo = list(zip([t for t, _ in demo], about_one_axis([X for _, X in demo]),
-                        strict=True))
+    if hinged:  # pushed a little further than shown: the soft arm ends short of its command
+        demo = list(zip([t for t, _ in demo], about_one_axis([X for _, X in demo],
+                                                             PUSH_FURTHER), strict=True))
     X_demo0 = demo[0][1]
     X_now0 = _symmetric_match(X_WO_now, X_demo0) if symmetry == "z" else X_WO_now
     anchors = _anchors(params, X_now0, X_demo0, references_now, references_demo)

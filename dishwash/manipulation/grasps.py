@@ -34,6 +34,7 @@ TIP_HEIGHT = 0.035  # m above the object's base the fingertips should stay
 # m the hand opens wider than the grasp's width to slide in: each finger 2.5 cm clear of
 # its side, enough to pass a flaring bowl's rim that the reconstructed model puts 5 mm in
 APPROACH_SPARE = 0.05
+LOCAL_HULL = 0.03  # m round the contact: the part of an open mesh a pinch closes on
 
 
 @dataclass(frozen=True)
@@ -181,9 +182,17 @@ def antipodal_pair(query: MeshQuery, point: np.ndarray, axis: np.ndarray,
 def grasps_at(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, *, axes: int = 48,
               approaches: int = 12, max_offset: float = 0.03,
               limit: int = 40) -> list[Grasp]:
-    """Antipodal, collision-free grasps near `contact_O`, best first (empty when none)."""
+    """Antipodal, collision-free grasps near `contact_O`, best first (empty when none).
+    On a mesh that is not closed (a flat fork's reconstruction has no underside) a line
+    enters and never leaves: the closing axes are then found on the convex hull of its
+    part within LOCAL_HULL of the contact (the fingers' path is still checked on the mesh)."""
     query = MeshQuery(mesh)
     c, _ = query.closest(np.asarray(contact_O, float))
+    pairs = query
+    if not mesh.is_watertight:
+        near = mesh.vertices[np.linalg.norm(mesh.vertices - c, axis=1) < LOCAL_HULL]
+        if len(near) >= 4:
+            pairs = MeshQuery(trimesh.convex.convex_hull(near))
     down_O = X_WO.rotation().inverse().multiply([0.0, 0.0, -1.0])
     out = []
     seen = []
@@ -194,7 +203,7 @@ def grasps_at(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, *, axes: i
     lines = [(p, axis) for axis in _directions(axes) for p in probes
              if axis[np.argmax(np.abs(axis))] > 0]  # +axis and -axis are one closing axis
     for probe, axis in lines:
-        pair = antipodal_pair(query, probe, axis)
+        pair = antipodal_pair(pairs, probe, axis)
         if pair is None:
             continue
         centre, width, alignment = pair
