@@ -186,11 +186,25 @@ class _NoSolution:
         return None
 
 
-def test_retiming_error_when_every_grid_fails(monkeypatch):
+def test_a_smoothstep_in_time_when_every_grid_fails(monkeypatch):
+    """Measured on the lever's way back at home: Toppra found no solution on any grid for a
+    0.37 rad path at the PD arm's accelerations. The fallback is slower but within every
+    limit, from rest to rest along the same path; without it, a RetimingError."""
     monkeypatch.setattr(retiming, "Toppra", _NoSolution)
+    path = path_through(random_waypoints(0))
     with pytest.raises(RetimingError, match="default, uniform-100, uniform-200, uniform-400"):
-        retime(path_through(random_waypoints(0)), velocity_limits=V, acceleration_limits=A)
+        retime(path, velocity_limits=V, acceleration_limits=A, smooth_fallback=False)
     assert issubclass(RetimingError, ValueError)
+    retimed = retime(path, velocity_limits=V, acceleration_limits=A)
+    assert retimed.grid == "smoothstep"
+    assert_within_limits(retimed)
+    q, v, _ = sampled(retimed)
+    np.testing.assert_allclose(v[0], 0.0, atol=1e-6)
+    np.testing.assert_allclose(retimed.trajectory.EvalDerivative(retimed.duration, 1).ravel(),
+                               0.0, atol=1e-6)
+    np.testing.assert_allclose(q[0], path.value(path.start_time()).ravel(), atol=1e-9)
+    np.testing.assert_allclose(retimed.trajectory.value(retimed.duration).ravel(),
+                               path.value(path.end_time()).ravel(), atol=1e-9)
 
 
 def test_retime_validates_its_arguments():
@@ -231,7 +245,6 @@ def test_toppra_retimer_passes_failures_through(monkeypatch):
     out = eval_retimer(JointPath(step=2, start_time=0.5, failure="no collision-free path"))
     assert (out.step, out.start_time, out.failure, out.trajectory) == (
         2, 0.5, "no collision-free path", None)
-    monkeypatch.setattr(retiming, "Toppra", _NoSolution)
+    monkeypatch.setattr(retiming, "Toppra", _NoSolution)  # the smoothstep instead
     out = eval_retimer(JointPath(step=6, waypoints=random_waypoints(0)))
-    assert out.step == 6 and out.trajectory is None
-    assert out.failure.startswith("retiming: Toppra found no time parameterization")
+    assert out.step == 6 and out.trajectory is not None and out.failure is None

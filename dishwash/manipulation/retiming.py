@@ -121,7 +121,8 @@ def path_through(waypoints: np.ndarray) -> PiecewisePolynomial:
 
 def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
            min_duration: float = 0.0, margin: float = MARGIN,
-           uniform_grids: tuple[int, ...] = UNIFORM_GRIDS) -> Retimed:
+           uniform_grids: tuple[int, ...] = UNIFORM_GRIDS,
+           smooth_fallback: bool = True) -> Retimed:
     """The fastest traversal of `path` (q(s), one row per joint, over any interval of s) that
     starts and ends at rest and keeps |dq/dt| <= velocity_limits and |d²q/dt²| <=
     acceleration_limits (scalars or one per joint), stretched uniformly in time to
@@ -133,7 +134,9 @@ def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
     A `PiecewisePolynomial` path whose tangent dq/ds jumps at a break (a first-order hold
     through waypoints) is retimed piece by piece, stopping at each such corner. The result is
     checked against the limits between grid points and slowed uniformly if it exceeds them.
-    Raises RetimingError if no grid gives a solution."""
+    If no grid gives a solution, each piece follows a quintic smoothstep in time, as slow as
+    the limits need (`_smoothstep`), unless `smooth_fallback` is False: then it raises
+    RetimingError."""
     dof = path.rows()
     v_max = _limits(velocity_limits, dof, "velocity_limits")
     a_max = _limits(acceleration_limits, dof, "acceleration_limits")
@@ -156,9 +159,13 @@ def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
             break
         logger.info("Toppra found no solution on the %s grid", grid)
     else:
-        raise RetimingError(f"Toppra found no time parameterization of the path "
-                            f"(s in [{path.start_time():g}, {path.end_time():g}]) on any grid: "
-                            f"{', '.join(grids)}")
+        if not smooth_fallback:
+            raise RetimingError(f"Toppra found no time parameterization of the path "
+                                f"(s in [{path.start_time():g}, {path.end_time():g}]) on any "
+                                f"grid: {', '.join(grids)}")
+        logger.info("Toppra found no solution on any grid; a smoothstep in time instead")
+        grid = "smoothstep"
+        scalings = [_smoothstep(p, margin * v_max, margin * a_max) for p in pieces]
     excess = max(_limit_excess(p, s, v_max, a_max) for p, s in zip(pieces, scalings, strict=True))
     time_scaling = _concatenate(scalings)
     if excess > 1.0:
@@ -263,6 +270,27 @@ def _solve(pieces: list[Trajectory], grid: str, v_max: np.ndarray,
     return scalings
 
 
+def _smoothstep(piece: Trajectory, v_max: np.ndarray, a_max: np.ndarray,
+                samples: int = 200, knots: int = 41) -> PiecewisePolynomial:
+    """A rest-to-rest time scaling s(t) of the piece along the quintic smoothstep, with the
+    duration the limits need: with L the piece's length in s, the smoothstep's top speed is
+    1.875 L / T and its top acceleration 5.77 L / T², so |q' ṡ| <= v and
+    |q'' ṡ² + q' s̈| <= a bound T from below (q' and q'' sampled along the piece). As a cubic
+    Hermite through `knots` points of it (the check after `retime` slows it if needed)."""
+    s0, s1 = piece.start_time(), piece.end_time()
+    length = s1 - s0
+    s = np.linspace(s0, s1, samples)
+    d1 = np.abs(np.hstack([piece.EvalDerivative(x, 1) for x in s]))  # dof x samples
+    d2 = np.abs(np.hstack([piece.EvalDerivative(x, 2) for x in s]))
+    t_v = 1.875 * length * np.max(d1 / v_max[:, None])
+    t_a = np.sqrt(np.max((d2 * (1.875 * length) ** 2 + d1 * 5.7735 * length) / a_max[:, None]))
+    duration = max(t_v, t_a, 1e-3)
+    u = np.linspace(0.0, 1.0, knots)
+    value = s0 + length * (10 * u**3 - 15 * u**4 + 6 * u**5)
+    rate = length * (30 * u**2 - 60 * u**3 + 30 * u**4) / duration
+    return PiecewisePolynomial.CubicHermite(duration * u, value[None, :], rate[None, :])
+
+
 def _concatenate(scalings: list[PiecewisePolynomial]) -> PiecewisePolynomial:
     """The pieces' s(t) one after the other, from t = 0 (breaks joined exactly: shifting and
     `ConcatenateInTime` can miss by an ulp, which it refuses)."""
@@ -310,7 +338,8 @@ class ToppraRetimer(LeafSystem):
         - trajectory
 
     The output carries the path's step, start time, hand opening and force. A path with its
-    `failure` set, or one Toppra cannot retime, comes out with `failure` set and no trajectory.
+    `failure` set comes out with `failure` set and no trajectory (one Toppra cannot retime on
+    any grid follows a smoothstep in time instead: see `retime`).
     Drake's cache and a `StepMemo` compute each retiming once per path.
     """
 
