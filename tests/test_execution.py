@@ -24,8 +24,6 @@ from dishwash.manipulation.messages import MeshBody, TimedTrajectory
 from dishwash.manipulation.motion import _Models, plan_ik, plan_path
 from dishwash.manipulation.perception import SceneObservation
 from dishwash.manipulation.proposals import KeyPose, propose
-from dishwash.vision.fusion import Cloud
-from dishwash.vision.models import Model
 from dishwash.world.fr3 import Q_READY
 
 
@@ -188,10 +186,8 @@ def test_a_missing_object_ends_the_run_with_a_pose_estimation_failure(tmp_path):
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
     ex = executor.GetMyContextFromRoot(context)
-    env = Model("environment", Cloud(np.random.default_rng(0).uniform(-1, 1, (200, 3)),
-                                     np.full((200, 3), 0.5)), static=True)
-    scene = SceneObservation(0.0, {}, {}, env, {"bowl": "'a blue bowl' not seen (0 points)",
-                                                "outlet": "'the green outlet' not seen"})
+    scene = SceneObservation(0.0, missing={"bowl": "'a blue bowl' not seen (0 points)",
+                                           "outlet": "'the green outlet' not seen"})
     executor.GetInputPort("scene").FixValue(ex, scene)
     executor.GetInputPort("plan").FixValue(ex, None)
     executor.GetInputPort("trajectory").FixValue(ex, TimedTrajectory())

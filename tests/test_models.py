@@ -14,7 +14,6 @@ from dishwash.vision.models import (
     convex_parts,
     convex_parts_near,
     cut_out,
-    environment_model,
     poisson_mesh,
     remove_outliers,
     write_model,
@@ -135,19 +134,6 @@ def test_a_fine_box_keeps_the_gap_the_whole_kitchen_fills():
     assert _inside_any(near, np.array([0.0, 0.036, 0.12]))
     assert _inside_any(near, np.array([0.0, -0.036, 0.12]))
     assert _inside_any(near, np.array([0.5, 0.0, -0.02]))  # and the counter
-
-
-def test_environment_leaves_each_object_out_by_its_own_clearance():
-    rng = np.random.default_rng(0)
-    scene = Cloud(np.column_stack([rng.uniform(-0.5, 0.5, (20000, 2)), np.zeros(20000)]),
-                  np.ones((20000, 3)))
-    bowl = Cloud(np.array([[-0.2, 0.0, 0.0]]), np.ones((1, 3)))
-    lever = Cloud(np.array([[0.2, 0.0, 0.0]]), np.ones((1, 3)))
-    env = environment_model(scene, [bowl, lever], clearance=[0.05, 0.015], voxel=0.005)
-    d_bowl = np.linalg.norm(env.cloud.points - bowl.points, axis=1)
-    d_lever = np.linalg.norm(env.cloud.points - lever.points, axis=1)
-    assert d_bowl.min() > 0.05 and d_lever.min() > 0.015
-    assert ((d_lever > 0.015) & (d_lever < 0.03)).sum() > 10  # only 1.5 cm round the lever
 
 
 def test_cut_out_removes_the_guessed_surface_where_an_object_was():

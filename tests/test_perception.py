@@ -269,10 +269,12 @@ def test_perceive_object_clouds_are_the_objects(synthetic, observation):
             assert synthetic.distance(other, cloud.points).min() > 0.05, (name, other)
 
 
+def _environment_points(observation) -> np.ndarray:
+    return Cloud.concatenate(deproject(d, K, X_WC) for d, K, X_WC, _ in observation.views).points
+
+
 def test_perceive_environment_is_the_rest(synthetic, observation):
-    env = observation.environment
-    assert env is not None and env.static
-    points = env.cloud.points
+    points = _environment_points(observation)
     assert (np.abs(points[:, 2] - 0.9) < 0.005).sum() > 500  # the table top
     for name in ("bowl", "lever", "outlet"):
         assert synthetic.distance(name, points).min() > 0.01, name
@@ -299,7 +301,7 @@ def test_perceive_leaves_the_robots_points_out(synthetic, models):
     _assert_posed(obs, "bowl")
     assert "not seen" in obs.missing["lever"] and PROMPTS["lever"] in obs.missing["lever"]
     assert len(obs.clouds["lever"]) == 0 and len(obs.clouds["outlet"]) == 0
-    assert (obs.environment.cloud.points[:, 0] <= 0.5).all()
+    assert (_environment_points(obs)[:, 0] <= 0.5).all()
 
 
 def _images(rgb: np.ndarray, depth_m: np.ndarray, unit: float):
@@ -339,7 +341,7 @@ def test_perceive_environment_views_leave_out_the_objects_and_the_robot(syntheti
     obs = perceive(synthetic.views, synthetic.cameras, ColorSegmenter(), PROMPTS, models,
                    lambda p: p[:, 0] > 0.5, Workspace())
     assert len(obs.views) == len(synthetic.cameras)
-    kept = Cloud.concatenate(deproject(d, K, X_WC) for d, K, X_WC, _ in obs.views).points
+    kept = _environment_points(obs)
     assert (kept[:, 0] <= 0.5).all()
     assert synthetic.distance("bowl", kept).min() > 0.03
     assert (np.abs(kept[:, 2] - 0.9) < 0.005).sum() > 500

@@ -1,11 +1,11 @@
 """Perception at execution time (paper steps b-e, on the station's live cameras).
 
-The same vision functions that learned the policy look at the execution scene: each
-camera's depth is deprojected and fused, the robot's own points are taken out using its
-known geometry at the measured configuration, the prompted objects are segmented and their
-clouds split as in learning, and each object is posed by ICP against the policy's model of
-it. The scene without the objects and the robot becomes the environment cloud the planner's
-collision model is built from. Nothing here reads ground truth.
+The same vision functions that learned the policy look at the execution scene: the
+prompted objects are segmented and their clouds split as in learning, the robot's own points
+are taken out using its known geometry at the measured configuration, and each object is
+posed by ICP against the policy's model of it. Each camera's depth without the objects and
+the robot is the environment as this frame sees it; the PolicyExecutor fuses several frames
+of it into the planner's collision model. Nothing here reads ground truth.
 """
 
 from __future__ import annotations
@@ -25,8 +25,7 @@ from pydrake.systems.sensors import ImageDepth16U, ImageRgba8U
 from scipy.spatial import cKDTree
 
 from dishwash.recording.format import CameraInfo
-from dishwash.vision.fusion import Cloud, Workspace, fuse, pixels_W
-from dishwash.vision.models import Model, environment_model
+from dishwash.vision.fusion import Cloud, Workspace, pixels_W
 from dishwash.vision.object_clouds import object_clouds
 from dishwash.vision.pose import PoseEstimate, estimate_pose
 from dishwash.vision.segmentation import color_word
@@ -116,13 +115,11 @@ class RobotGeometry:
 @dataclass(frozen=True)
 class SceneObservation:
     """What the cameras show at `time`: each object's pose (None where it is not seen,
-    with the reason in `missing`), the object clouds, and the environment cloud (the scene
-    without the objects and the robot, world frame)."""
+    with the reason in `missing`), the object clouds, and the environment views."""
 
     time: float = 0.0
     poses: dict = field(default_factory=dict)  # name -> PoseEstimate
     clouds: dict = field(default_factory=dict)  # name -> Cloud
-    environment: Model | None = None
     missing: dict = field(default_factory=dict)  # name -> why
     # Each camera's (depth in m, K, X_WC, rgb) with the robot's and the objects' pixels at
     # depth 0: the environment as this frame sees it, for fusing many frames (`tsdf_fuse`).
@@ -152,9 +149,6 @@ def perceive(views: dict[str, tuple[np.ndarray, np.ndarray]], cameras: list[Came
                            anchors={"lever": "outlet"}, smooth=dict.fromkeys(prompts, SMOOTH))
     clouds = {o: Cloud(c.points[~robot_near(c.points)], c.colors[~robot_near(c.points)])
               for o, c in clouds.items()}
-    scene = fuse([(depths[c.name], c.K, c.X_WC, views[c.name][0], None, 2) for c in cameras],
-                 workspace, voxel=0.01)
-    scene = Cloud(scene.points[~robot_near(scene.points)], scene.colors[~robot_near(scene.points)])
     poses, missing = {}, {}
     for name, model in models.items():
         cloud = clouds.get(name, Cloud())
@@ -175,10 +169,8 @@ def perceive(views: dict[str, tuple[np.ndarray, np.ndarray]], cameras: list[Came
                 poses[name].X_WO.multiply(model.points.T).T, model.colors)])
         if len(cloud):
             objects.append((cloud, FIXTURE_CLEARANCE if name in FIXTURES else OBJECT_CLEARANCE))
-    environment = environment_model(flatten_supports(scene), [c for c, _ in objects],
-                                    clearance=[r for _, r in objects])
     views_env = _environment_views(views, cameras, masks, objects, robot_near)
-    return SceneObservation(time, poses, clouds, environment, missing, views_env, workspace)
+    return SceneObservation(time, poses, clouds, missing, views_env, workspace)
 
 
 def _environment_views(views: dict, cameras: list[CameraInfo], masks: dict, objects: list,

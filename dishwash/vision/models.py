@@ -192,20 +192,16 @@ def object_model(name: str, cloud_W: Cloud, voxel: float = 0.0025) -> Model:
     return Model(name, Cloud(p - origin, cloud.colors), RigidTransform(origin))
 
 
-def environment_model(scene_W: Cloud, objects_W: list[Cloud],
-                      clearance: float | list[float] = 0.02, voxel: float = 0.01) -> Model:
+def environment_model(scene_W: Cloud, objects_W: list[Cloud], clearance: float = 0.02,
+                      voxel: float = 0.01) -> Model:
     """The scene without the prompted objects' points (nor anything within `clearance` of
-    them: one distance for all, or one per object), downsampled and outliers removed, in the
-    world frame."""
+    them), downsampled and outliers removed, in the world frame."""
     scene = Cloud.from_open3d(scene_W.to_open3d().voxel_down_sample(voxel))
-    clearances = np.broadcast_to(np.asarray(clearance, float), (len(objects_W),))
-    keep = np.ones(len(scene), bool)
-    for cloud, c in zip(objects_W, clearances, strict=True):
-        if len(cloud) and len(scene):
-            d, _ = cKDTree(cloud.points).query(scene.points, k=1, distance_upper_bound=c)
-            keep &= d > c
-    return Model("environment", remove_outliers(Cloud(scene.points[keep], scene.colors[keep])),
-                 RigidTransform(), static=True)
+    objects = Cloud.concatenate(objects_W)
+    if len(objects) and len(scene):
+        d, _ = cKDTree(objects.points).query(scene.points, k=1)
+        scene = Cloud(scene.points[d > clearance], scene.colors[d > clearance])
+    return Model("environment", remove_outliers(scene), RigidTransform(), static=True)
 
 
 def trim_unsupported(mesh: trimesh.Trimesh, cloud: Cloud, distance: float) -> trimesh.Trimesh:
