@@ -72,15 +72,12 @@ def deproject(depth_m: np.ndarray, K: np.ndarray, X_WC: np.ndarray, rgb: np.ndar
               max_depth: float = 4.0) -> Cloud:
     """Pixels with depth (and in `mask`) as world points: p_W = X_WC (z K^-1 [u, v, 1])."""
     d = depth_m[::stride, ::stride]
-    v, u = np.mgrid[0:depth_m.shape[0]:stride, 0:depth_m.shape[1]:stride]
     keep = (d > 0) & (d < max_depth) & np.isfinite(d)
     if mask is not None:
         keep &= mask[::stride, ::stride]
-    z = d[keep].astype(np.float64)
-    x = (u[keep] - K[0, 2]) * z / K[0, 0]
-    y = (v[keep] - K[1, 2]) * z / K[1, 1]
-    p_C = np.column_stack([x, y, z])
-    p_W = p_C @ X_WC[:3, :3].T + X_WC[:3, 3]
+    # every stride-th pixel: the intrinsics of the subsampled image
+    K_d = np.diag([1.0 / stride, 1.0 / stride, 1.0]) @ np.asarray(K, float)
+    p_W = pixels_W(np.where(keep, d, 0.0), K_d, X_WC)[keep.ravel()]
     if rgb is None:
         colors = np.full((len(p_W), 3), 0.5)
     else:
