@@ -45,6 +45,15 @@ def test_poisson_reconstructs_a_sphere():
         poisson_mesh(Cloud(np.zeros((10, 3)), np.zeros((10, 3))))
 
 
+def test_poisson_gives_the_same_surface_every_time():
+    """The same cloud, the same mesh: Open3D's Poisson on several threads does not."""
+    pts, _ = trimesh.sample.sample_surface(profile_mesh(DISHES["blue_bowl"]), 20000, seed=1)
+    cloud = Cloud(np.asarray(pts), np.ones((len(pts), 3)))
+    first, second = poisson_mesh(cloud), poisson_mesh(cloud)
+    np.testing.assert_array_equal(first.vertices, second.vertices)
+    np.testing.assert_array_equal(first.faces, second.faces)
+
+
 @pytest.fixture(scope="module")
 def bowl_parts():
     mesh = profile_mesh(DISHES["blue_bowl"])

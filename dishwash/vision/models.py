@@ -50,10 +50,13 @@ def poisson_mesh(cloud: Cloud, depth: int = 8, density_quantile: float = 0.02,
         pcd.orient_normals_towards_camera_location(camera_side)
     else:
         pcd.orient_normals_consistent_tangent_plane(15)
-    # Quiet: Open3D prints its warnings on stdout, where `--json` output goes.
+    # Quiet: Open3D prints its warnings on stdout, where `--json` output goes. One thread:
+    # with more, the same cloud gives a different surface from run to run (measured: the
+    # lab's environment came out in 155, 160 or 169 convex parts for one seed), and on
+    # this machine's two cores it is no slower.
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-            pcd, depth=depth)
+            pcd, depth=depth, n_threads=1)
     densities = np.asarray(densities)
     mesh.remove_vertices_by_mask(densities < np.quantile(densities, density_quantile))
     box = pcd.get_axis_aligned_bounding_box()
