@@ -161,6 +161,34 @@ def test_ik_reaches_a_grasp_and_reports_an_unreachable_one(box_scene):
     assert plan_path(bad, plan, models, rng).failure == plan.failure
 
 
+def test_a_grasp_is_taken_only_if_the_whole_carry_is_free(box_scene, tmp_path):
+    """Lifted, then carried sideways through a wall: each key pose is clear, the way
+    between them is not, so no grasp is taken; without the wall one is."""
+    root, cube, X_WO = box_scene
+    wall = trimesh.creation.box([0.4, 0.02, 0.5])
+    wall.apply_translation([0.45, 0.12, 0.5])
+    wall.export(tmp_path / "wall.obj")
+    models = _Models(RigidTransform())
+    grasps = tuple(grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[:4])
+    up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
+    beyond = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.25, 0.15])
+    poses = (KeyPose(0.0, X_WO, ("environment",)), KeyPose(1.0, up), KeyPose(2.0, beyond))
+    table = MeshBody("table", (str(root / "table.obj"),))
+    cube_body = MeshBody("cube", (str(root / "cube.obj"),), X_WO)
+    for bodies, free in (((table, cube_body), True),
+                         ((table, MeshBody("wall", (str(tmp_path / "wall.obj"),)), cube_body),
+                          False)):
+        request = PlanRequest(step=1, kind="reach", q_start=Q_READY, bodies=bodies,
+                              touching=("cube",), poses=poses, grasps=grasps, label="reach")
+        plan = plan_ik(request, propose(list(poses), "none", tilt=False), models,
+                       np.random.default_rng(0))
+        if free:
+            assert plan.failure is None
+        else:
+            # the dense check's reason (a key pose alone would say "carrying: key pose")
+            assert plan.failure is not None and "carrying: in collision" in plan.failure
+
+
 def _tiny_policy(tmp_path) -> tuple[dict, object]:
     mesh = trimesh.creation.box([0.05, 0.05, 0.05])
     for name in ("bowl", "outlet"):

@@ -178,12 +178,25 @@ def test_a_cylinder_as_wide_as_the_hand_closes_on_is_grasped():
 
 
 def test_first_grasps_approach_from_distinct_directions(grasped):
+    """Distinct: another approach, or the same one with the wrist on the other side."""
     _, _, grasps = grasped
-    first = [g.X_OG.rotation().col(2) for g in grasps[:3]]
+    first = [g.X_OG.rotation() for g in grasps[:3]]
     for i in range(3):
         for j in range(i):
-            assert first[i] @ first[j] < np.cos(np.radians(25.0))
+            assert (first[i].col(2) @ first[j].col(2) < np.cos(np.radians(25.0))
+                    or first[i].col(0) @ first[j].col(0) < np.cos(np.radians(25.0)))
     assert diverse(grasps) == grasps  # already in diverse order
+
+
+def test_both_wrist_sides_are_offered(grasped):
+    """The fingers bend toward the tcp's x: the same pinch with the closing axis reversed
+    holds the wrist on the other side of the pads, a different grasp."""
+    _, _, grasps = grasped
+    for g in grasps[:4]:
+        R = g.X_OG.rotation()
+        assert any(h.X_OG.rotation().col(2) @ R.col(2) > 0.999
+                   and h.X_OG.rotation().col(0) @ R.col(0) < -0.999
+                   and np.allclose(h.X_OG.translation(), g.X_OG.translation()) for h in grasps)
 
 
 def _grasp(approach, score: float) -> Grasp:

@@ -9,6 +9,8 @@ from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
 from dishwash.manipulation.execution import PlanRequest
 from dishwash.manipulation.proposals import (
+    DROP_FAR,
+    DROP_NEAR,
     DROPS,
     SCALES,
     TILTS,
@@ -16,6 +18,7 @@ from dishwash.manipulation.proposals import (
     KeyPose,
     PoseProposer,
     Proposal,
+    _near_stream,
     keeps_contacts,
     propose,
 )
@@ -252,3 +255,32 @@ def test_dropped_proposals_lower_the_dish_in_the_stream_and_on_the_way_in_and_ou
                 assert dz == pytest.approx(p.drop, abs=1e-12)
             else:
                 assert -1e-12 <= dz <= p.drop + 1e-12
+
+
+def test_a_drop_lowers_the_dish_near_the_stream_only(demo, proposals):
+    """On the way in and out the dish goes lower only near the stream's axis: where it
+    still crosses the counter (beyond DROP_FAR) it keeps the demonstrated height."""
+    _, _, out = proposals
+    far = [i for i, k in enumerate(demo) if "environment" not in k.touching
+           and np.hypot(*(k.X_WO.translation()[:2] - STREAM_XY)) > DROP_FAR]
+    assert far, "the test trajectory should cross the counter away from the stream"
+    dropped = [p for p in out if p.drop and not any(p.tilt) and p.scale == 1.0]
+    assert dropped or not proposals[1]
+    for p in dropped:
+        for i in far:
+            assert p.poses[i].X_WO.translation()[2] == pytest.approx(
+                demo[i].X_WO.translation()[2], abs=1e-12)
+    assert _near_stream(np.array([*STREAM_XY + [DROP_NEAR, 0.0], 1.0]), STREAM_XY, False) == 1.0
+    assert _near_stream(np.array([*STREAM_XY + [0.0, 0.17], 1.0]), STREAM_XY, False) == \
+        pytest.approx((DROP_FAR - 0.17) / (DROP_FAR - DROP_NEAR))
+    assert _near_stream(np.array([*STREAM_XY + [0.0, 0.3], 1.0]), STREAM_XY, True) == 1.0
+    assert _near_stream(np.array([9.0, 9.0, 1.0]), None, False) == 1.0
+
+
+def test_every_grip_round_the_rim_comes_before_a_tilt(proposals):
+    """Turning a symmetric bowl about its axis only moves the hand on the rim: the
+    demonstration's turns are all tried before any other change."""
+    symmetry, tilt, out = proposals
+    plain = [not any(p.tilt) and p.scale == 1.0 and not p.drop for p in out]
+    n = TURN_STEPS if symmetry == "z" else 1
+    assert all(plain[:n]) and (not tilt or not plain[n])

@@ -13,6 +13,7 @@ surface is to the fingers, and how near the grasp is to the demonstrated locatio
 from __future__ import annotations
 
 import functools
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -110,11 +111,9 @@ def _directions(n: int) -> np.ndarray:
     return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
 
 
-@functools.cache
-def _finger_boxes(opening: float) -> tuple:
-    """The fingers' collision boxes at `opening` as (X_TB, size), in the tcp frame T, from
-    the hand's model (its fingers bend 45 degrees: the links above the pads stand 3-5 cm
-    to the side of them along the tcp's x)."""
+def _hand_boxes(opening: float, bodies: tuple) -> tuple:
+    """The collision boxes of the hand model's `bodies` at `opening` as (X_TB, size), in
+    the tcp frame T."""
     plant = MultibodyPlant(0.0)
     scene_graph = SceneGraph()
     plant.RegisterAsSourceForSceneGraph(scene_graph)
@@ -126,7 +125,7 @@ def _finger_boxes(opening: float) -> tuple:
     inspector = scene_graph.model_inspector()
     X_WT = plant.GetFrameByName("tcp").CalcPoseInWorld(context)
     out = []
-    for name in ("fr3_leftfinger", "fr3_rightfinger"):
+    for name in bodies:
         body = plant.GetBodyByName(name)
         X_TB = X_WT.InvertAndCompose(plant.EvalBodyPoseInWorld(context, body))
         for g in plant.GetCollisionGeometriesForBody(body):
@@ -135,6 +134,13 @@ def _finger_boxes(opening: float) -> tuple:
                 out.append((X_TB.multiply(inspector.GetPoseInFrame(g)),
                             np.array([shape.width(), shape.depth(), shape.height()])))
     return tuple(out)
+
+
+@functools.cache
+def _finger_boxes(opening: float) -> tuple:
+    """The fingers' boxes (see `_hand_boxes`): they bend 45 degrees, so the links above
+    the pads stand 3-5 cm to the side of them along the tcp's x."""
+    return _hand_boxes(opening, ("fr3_leftfinger", "fr3_rightfinger"))
 
 
 def _box_points(X: RigidTransform, size: np.ndarray) -> np.ndarray:
@@ -201,21 +207,23 @@ def grasps_at(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, *, axes: i
     up = -down_O
     probes = [c] + [c + 0.01 * d for d in _directions(14)] + [c + h * up for h in (0.01, 0.02)]
     lines = [(p, axis) for axis in _directions(axes) for p in probes
-             if axis[np.argmax(np.abs(axis))] > 0]  # +axis and -axis are one closing axis
-    for probe, axis in lines:
-        pair = antipodal_pair(pairs, probe, axis)
+             if axis[np.argmax(np.abs(axis))] > 0]  # +axis and -axis cross at the same pair
+    for probe, line in lines:
+        pair = antipodal_pair(pairs, probe, line)
         if pair is None:
             continue
         centre, width, alignment = pair
         if np.linalg.norm(centre - c) > max_offset:
             continue
-        if any(np.linalg.norm(centre - s) < 1e-3 and abs(axis @ a) > 0.98 for s, a in seen):
+        if any(np.linalg.norm(centre - s) < 1e-3 and abs(line @ a) > 0.98 for s, a in seen):
             continue
-        seen.append((centre, axis))
-        u = np.cross(axis, [0.0, 0.0, 1.0] if abs(axis[2]) < 0.9 else [1.0, 0.0, 0.0])
-        u /= np.linalg.norm(u)
-        v = np.cross(axis, u)
-        for k in range(approaches):
+        seen.append((centre, line))
+        # The fingers bend to the tcp's +x: the hand turned half a turn about its approach
+        # (the closing axis reversed) puts the wrist on the other side of the pads.
+        for axis, k in itertools.product((line, -line), range(approaches)):
+            u = np.cross(axis, [0.0, 0.0, 1.0] if abs(axis[2]) < 0.9 else [1.0, 0.0, 0.0])
+            u /= np.linalg.norm(u)
+            v = np.cross(axis, u)
             a = np.cos(2 * np.pi * k / approaches) * u + np.sin(2 * np.pi * k / approaches) * v
             R = RotationMatrix(np.column_stack([np.cross(axis, a), axis, a]))
             X_OG = RigidTransform(R, centre)
@@ -239,8 +247,10 @@ def diverse(grasps: list[Grasp], angle: float = np.radians(25.0)) -> list[Grasp]
     next one tried is not its near twin."""
     picked, rest = [], []
     for g in grasps:
-        a = g.X_OG.rotation().col(2)
-        if all(a @ p.X_OG.rotation().col(2) < np.cos(angle) for p in picked):
+        R = g.X_OG.rotation()
+        # a twin approaches alike with the wrist on the same side (the fingers are bent)
+        if all(R.col(2) @ p.X_OG.rotation().col(2) < np.cos(angle)
+               or R.col(0) @ p.X_OG.rotation().col(0) < np.cos(angle) for p in picked):
             picked.append(g)
         else:
             rest.append(g)

@@ -4,7 +4,8 @@
 IkSolver: for the executor's step, joint configurations for the hand's tcp. A reach tries
 the proposals in turn and, in each, the grasp candidates best first; a grasp is taken only
 if it also carries the object along the whole maintained contact that follows (checked on a
-few of its key poses), so the robot does not pick up a bowl it then cannot rinse. A follow
+few of its key poses, then along all of it as the follow solves it), so the robot does not
+pick up a bowl it then cannot rinse. A follow
 solves IK along the object's key poses in the hand. RrtConnectPlanner links the step's start
 configuration to the IK solutions by RRT-Connect where they are not already joined, and
 checks every segment at fine resolution. Either reports a motion planning failure when no
@@ -173,6 +174,15 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                                                     rng)).success), None)
                 if bad is not None:
                     reasons.append(f"carrying: key pose {bad[0]}: {bad[1].reason}")
+                    continue
+                # then the whole way, as the follow will solve it: from the grasp, each
+                # pose seeded from the last (a few separate poses can each be reachable
+                # while no one arm motion passes through them all)
+                dense, _ = _dense(proposal.poses, X_OG)
+                _, why = _follow_ik(models, carry, _sliding(dense, X_WG, grasp.push), r.q[-1],
+                                    rng)
+                if why:
+                    reasons.append(f"carrying: {why}")
                     continue
             # the grasp in the request's frame (the start pose is never tilted)
             X_OG = X_ref.inverse().multiply(X_WO).multiply(X_OG)

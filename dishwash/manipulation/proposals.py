@@ -15,10 +15,11 @@ can be out of the arm's reach, or the grasp on a bowl's rim can face away from t
   wrist flips a bowl 150 degrees to pour; 90 empties it too), with the same contact check;
 - lower under the stream, while the object is in the water: the water still falls on the
   same spot (a hand holding a bowl's rim 17 cm under the outlet, where the human's did,
-  meets the spout).
+  meets the spout); on the way in and out the drop ramps in near the stream only, so the
+  dish is not lowered into the counter it crosses.
 
 The first proposal is always the demonstration itself; the rest follow in order of how
-little they change it.
+little they change it (a grip elsewhere on a symmetric rim counts as almost no change).
 """
 
 from __future__ import annotations
@@ -36,6 +37,10 @@ TURN_STEPS = 12  # about a symmetry axis: every 30 degrees
 TILTS = np.radians([-10.0, 10.0])  # about the other axes, on the poses in the air
 SCALES = (0.75, 0.6)  # less of the demonstration's turn away from upright, in the air
 DROPS = (0.06, 0.12, 0.18)  # m lower under the stream (the water still falls on the same spot)
+TURN_WEIGHT = 0.05  # of a turn about the symmetry axis in `Proposal.change`, per rad
+# m from the stream's axis (horizontally) within which all of a drop applies, and beyond
+# which none does: the dish goes lower over the sink only, not while it crosses the counter
+DROP_NEAR, DROP_FAR = 0.12, 0.22
 
 
 @dataclass(frozen=True)
@@ -61,8 +66,11 @@ class Proposal:
 
     @property
     def change(self) -> float:
-        return (abs(np.arctan2(np.sin(self.turn), np.cos(self.turn))) + sum(map(abs, self.tilt))
-                + 2.0 * (1.0 - self.scale) + 3.0 * self.drop)
+        """How far the proposal departs from the demonstration. A turn about the symmetry
+        axis changes nothing the task sees, only where the hand holds the rim, so it
+        weighs little: every grip round the rim comes before a tilt."""
+        return (TURN_WEIGHT * abs(np.arctan2(np.sin(self.turn), np.cos(self.turn)))
+                + sum(map(abs, self.tilt)) + 2.0 * (1.0 - self.scale) + 3.0 * self.drop)
 
     def grip(self) -> RigidTransform:
         """X_OO': the frame the grasp is given in, turned about the symmetry axis."""
@@ -138,7 +146,8 @@ def propose(poses: list[KeyPose], symmetry: str, centre_O=(0.0, 0.0, 0.03),
                 X = tilted(scaled(X, R_start, factor, centre_O), angles, centre_O)
                 if drop:
                     X = RigidTransform(X.rotation(), X.translation() - [
-                        0.0, 0.0, drop * _drop_fraction(k.time, wet, lift, down)])
+                        0.0, 0.0, drop * _drop_fraction(k.time, wet, lift, down)
+                        * _near_stream(X.translation(), stream_xy, "water" in k.touching)])
             if not keeps_contacts(k, X, stream_xy):
                 break
             new.append(KeyPose(k.time, X, k.touching))
@@ -155,6 +164,16 @@ def _drop_fraction(t: float, wet: list, lift: float | None, down: float | None) 
     if t < wet[0]:
         return 1.0 if lift is None else float(np.clip((t - lift) / (wet[0] - lift), 0, 1))
     return 1.0 if down is None else float(np.clip((down - t) / (down - wet[-1]), 0, 1))
+
+
+def _near_stream(p_W: np.ndarray, stream_xy, wet: bool) -> float:
+    """How much of a drop applies by where the object is: all of it in the water or within
+    DROP_NEAR of the stream's axis, none beyond DROP_FAR (or all, where the stream is not
+    known)."""
+    if wet or stream_xy is None:
+        return 1.0
+    d = float(np.hypot(p_W[0] - stream_xy[0], p_W[1] - stream_xy[1]))
+    return float(np.clip((DROP_FAR - d) / (DROP_FAR - DROP_NEAR), 0.0, 1.0))
 
 
 class PoseProposer(LeafSystem):
