@@ -11,9 +11,13 @@ from pydrake.math import RigidTransform, RotationMatrix
 from dishwash.manipulation.grasps import (
     ANTIPODAL,
     APPROACH,
+    FINGER_CLEARANCE,
     MAX_WIDTH,
+    PRESS,
+    PUSH_FACES,
     Grasp,
     MeshQuery,
+    _closed_finger_points,
     antipodal_pair,
     diverse,
     grasps_at,
@@ -285,7 +289,29 @@ def test_pushes_try_each_offset_before_another_approach():
     assert np.linalg.norm(np.array(spots[0])[1:] - contact[1:]) < 1e-6
     for g in pushes:
         assert g.push and g.opening == 0.0
-        np.testing.assert_allclose(g.X_OG.rotation().col(0), [-1.0, 0.0, 0.0], atol=1e-9)
+        np.testing.assert_allclose(g.X_OG.rotation().multiply(np.asarray(g.push_face)),
+                                   [-1.0, 0.0, 0.0], atol=1e-9)
+
+
+def test_a_push_may_use_any_face_of_the_closed_fingers():
+    """Front, back or a side: the bent links stand ahead of, behind or beside the push
+    (ahead, beside a faucet's column, they meet it). Whichever face, it lands on the
+    surface pressing PRESS into it, and the hand comes in backed off against the push."""
+    contact = np.array([0.009, 0.0, 0.08])
+    d = np.array([-1.0, 0.0, 0.0])
+    pushes = push_contacts(_lever(), contact, RigidTransform(), d, limit=400)
+    assert {g.push_face for g in pushes} == set(PUSH_FACES)
+    fingers = _closed_finger_points()
+    for face in PUSH_FACES:
+        g = next(g for g in pushes if g.push_face == face)
+        p = g.X_OG.multiply(fingers.T).T
+        at_pads = np.abs(fingers[:, 2]) < 0.015
+        # the face furthest along the push is PRESS past the lever's +x face
+        assert float(np.max(p[at_pads] @ d)) == pytest.approx(float(contact @ d) + PRESS,
+                                                               abs=1e-6)
+        off = g.approach(g.X_OG)[1]
+        np.testing.assert_allclose(off.translation() - g.X_OG.translation(),
+                                   -(PRESS + 2 * FINGER_CLEARANCE) * d, atol=1e-9)
 
 
 def test_an_open_mesh_is_pinched_on_its_local_hull():

@@ -43,7 +43,11 @@ class Grasp:
     X_OG: RigidTransform  # the tcp in the object frame
     width: float  # m between the two contact points
     score: float
-    push: bool = False  # a closed hand pushing with its fingertips' front, not a pinch
+    push: bool = False  # a closed hand pushing with its fingers, not a pinch
+    # which face of the closed fingers pushes, as the push's direction in the tcp frame:
+    # +x their front (the links above the pads bend ahead, toward what is pushed), -x their
+    # back (the bent links stay behind), +-y a side (the bent links stand beside the push)
+    push_face: tuple = (1.0, 0.0, 0.0)
 
     @property
     def opening(self) -> float:
@@ -58,7 +62,8 @@ class Grasp:
         then onto it."""
         if not self.push:
             return [pre_grasp(X_WG), pre_grasp(X_WG, APPROACH / 2), X_WG]
-        off = X_WG.multiply(RigidTransform([-(PRESS + 2 * FINGER_CLEARANCE), 0.0, 0.0]))
+        off = X_WG.multiply(RigidTransform(-(PRESS + 2 * FINGER_CLEARANCE)
+                                           * np.asarray(self.push_face, float)))
         return [pre_grasp(off), off, X_WG]
 
 
@@ -262,13 +267,25 @@ def pre_grasp(X_WG: RigidTransform, distance: float = APPROACH) -> RigidTransfor
     return RigidTransform(X_WG.rotation(), X_WG.translation() - distance * X_WG.rotation().col(2))
 
 
-PAD_HALF_WIDTH = 0.01  # m from the tcp to the closed fingers' front (the pads' x extent)
 PRESS = 0.004  # m a push aims past the surface, so that the finger presses on it
+PAD_HALF_LENGTH = 0.015  # m along the approach either side of the tcp that the pads cover
+
+
+PUSH_FACES = ((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0))
 
 
 def _closed_finger_points() -> np.ndarray:
     """Sample points of the closed fingers (tcp frame)."""
     return _finger_points(0.0)
+
+
+@functools.cache
+def _front(face: tuple) -> float:
+    """How far the closed fingers reach from the tcp along `face` (tcp frame), at the
+    pads' height: 1 cm to the front and back, 1.6 cm to the sides."""
+    p = _closed_finger_points()
+    near = p[np.abs(p[:, 2]) < PAD_HALF_LENGTH]
+    return float(np.max(near @ np.asarray(face, float)))
 
 
 def push_point(mesh: trimesh.Trimesh, p: np.ndarray, d: np.ndarray,
@@ -291,9 +308,10 @@ def push_contacts(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, push_O
                   approaches: int = 16, limit: int = 24) -> list[Grasp]:
     """Fingertip contacts for an object the hand pushes rather than holds (a faucet lever
     beside its spout leaves no room to pinch it). `push_O` is the direction the contact
-    location moved in the demonstration (object frame): the closed fingers' front goes on
-    the surface on the side it was pushed from, facing along the push, and slides in square
-    to it without touching the mesh before it arrives. The push may land up to 1.8 cm to
+    location moved in the demonstration (object frame): a face of the closed fingers (their
+    front, back or a side: `Grasp.push_face`) goes on the surface on the side it was pushed
+    from, facing along the push, and slides in square to it without touching the mesh
+    before it arrives. The push may land up to 1.8 cm to
     either side of the location, on the same face or up to 4 mm beyond its edge (the fingers
     are wider than a lever's handle, and a finger beside the handle can meet the faucet).
     Best first: at the location, approaching from above; then the best of each other offset
@@ -314,18 +332,26 @@ def push_contacts(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, push_O
         c = push_point(mesh, p, d)
         if np.linalg.norm(np.cross(c - p, d)) > 1e-6 or query.distance(c[None])[0] > 0.004:
             continue  # nothing of the object there to push
-        for k in range(approaches):
+        # any face of the closed fingers on the surface (see Grasp.push_face): beside a
+        # faucet's column the links bent ahead of the pads can meet it
+        for face, k in itertools.product(PUSH_FACES, range(approaches)):
             a = np.cos(2 * np.pi * k / approaches) * u + np.sin(2 * np.pi * k / approaches) * v
-            x = -n
-            R = RotationMatrix(np.column_stack([x, np.cross(a, x), a]))
-            X_OG = RigidTransform(R, c + (PAD_HALF_WIDTH - PRESS) * n)
+            f = np.asarray(face, float)
+            if f[0]:
+                x = f[0] * d
+                R = RotationMatrix(np.column_stack([x, np.cross(a, x), a]))
+            else:
+                y = f[1] * d
+                R = RotationMatrix(np.column_stack([np.cross(y, a), y, a]))
+            X_OG = RigidTransform(R, c + (_front(face) - PRESS) * n)
             # sliding in backed off from the surface (the last move presses onto it)
-            path = np.vstack([X_OG.multiply((fingers - [PRESS + 2 * FINGER_CLEARANCE, 0, s]).T).T
+            back = (PRESS + 2 * FINGER_CLEARANCE) * f
+            path = np.vstack([X_OG.multiply((fingers - back - [0, 0, s]).T).T
                               for s in np.linspace(0.0, APPROACH, 7)])
             if query.distance(path).min() < FINGER_CLEARANCE:
                 continue
             score = float(a @ down_O) - 20.0 * np.hypot(du, dv)
-            out.append(((du, dv), Grasp(X_OG, 0.0, score, push=True)))
+            out.append(((du, dv), Grasp(X_OG, 0.0, score, push=True, push_face=face)))
     # Round the offsets in turn, each one's best approach first: beside a faucet's column
     # the location itself may leave no room for the fingers while 1 cm to one side does.
     by_offset: dict = {}
