@@ -305,7 +305,7 @@ def push_point(mesh: trimesh.Trimesh, p: np.ndarray, d: np.ndarray,
 
 
 def push_contacts(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, push_O, *,
-                  approaches: int = 16, limit: int = 24) -> list[Grasp]:
+                  approaches: int = 16, limit: int = 52) -> list[Grasp]:
     """Fingertip contacts for an object the hand pushes rather than holds (a faucet lever
     beside its spout leaves no room to pinch it). `push_O` is the direction the contact
     location moved in the demonstration (object frame): a face of the closed fingers (their
