@@ -231,6 +231,26 @@ def test_a_missing_object_ends_the_run_with_a_pose_estimation_failure(tmp_path):
         "make_contact bowl"
 
 
+def test_the_arm_stays_where_it_is_when_the_policy_ends(tmp_path):
+    """Done or failed for good, the hand holds the arm where it is, not where the last
+    motion began (that sent the arm from home back to the lever, past the rack)."""
+    policy, root = _tiny_policy(tmp_path)
+    executor = PolicyExecutor(policy, root, q_home=Q_READY, work_dir=tmp_path / "work")
+    context = executor.CreateDefaultContext()
+    q_now = Q_READY + 0.1
+    executor.GetInputPort("fr3.position_measured").FixValue(context, q_now)
+    executor.GetInputPort("hand.state_measured").FixValue(context, [0.0, 0.0])
+    elsewhere = PlanRequest(step=7, kind="move", q_start=Q_READY - 0.3, label="retreat")
+    p = executor._next(context, Progress(primitive=0, phase="retreat", step=7,
+                                         request=elsewhere), 5.0, Q_READY)
+    assert p.phase == "done" and p.request.kind == "hold" and p.request.step == 8
+    np.testing.assert_allclose(p.request.q_start, Q_READY)
+    p = executor._fail(context, Progress(primitive=0, phase="reach", step=3,
+                                         request=elsewhere), 5.0, "other", "the last one")
+    assert p.phase == "failed" and p.request.kind == "hold"
+    np.testing.assert_allclose(p.request.q_start, q_now)
+
+
 def test_a_failure_with_the_dish_in_the_hand_lets_go_before_backing_out(tmp_path):
     """Backing out while the fingers open would carry the dish off (and score a pick the
     policy never made): the recovery opens the hand where it is, then retreats; a hand that

@@ -346,7 +346,8 @@ class PolicyExecutor(LeafSystem):
                 return replace(p, phase="recover", step=p.step + 1, request=request)
             return self._recover(p, t, q_now)
         return replace(p, phase="failed", request=replace(
-            p.request, kind="hold", step=p.step + 1, start_time=t, label="failed"))
+            p.request, kind="hold", step=p.step + 1, start_time=t, label="failed",
+            q_start=q_now))
 
     def _recover(self, p: Progress, t: float, q_now: np.ndarray,
                  opening: float | None = None) -> Progress:
@@ -472,9 +473,12 @@ class PolicyExecutor(LeafSystem):
                 k += 1
                 p = replace(p, primitive=k)
             if k >= len(prims):
+                # stay where the last motion ended (the last request's q_start is where
+                # that motion began: holding it sent the arm back there)
                 return replace(p.logged(t, "policy done"), phase="done",
                                request=replace(p.request, kind="hold", step=p.step + 1,
-                                               start_time=t, label="done"))
+                                               start_time=t, label="done",
+                                               q_start=np.asarray(q_end, float)))
             if prims[k]["type"] != "make_contact":
                 return self._fail(context, p, t, "other", f"primitive {k} is a {prims[k]['type']}, "
                                   "expected make_contact")
