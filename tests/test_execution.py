@@ -184,6 +184,16 @@ def test_a_grasp_is_taken_only_if_the_whole_carry_is_free(box_scene, tmp_path):
                        np.random.default_rng(0))
         if free:
             assert plan.failure is None
+            # the carry it checked goes to the follow, which starts from it
+            checked, q_carry = plan.carry
+            assert checked == ((0.0, 0.0), 1.0, 0.0) and q_carry.shape[1] == 7
+            follow = PlanRequest(step=2, kind="follow", q_start=plan.q[-1], bodies=(table,),
+                                 poses=poses, grasps=(plan.grasp,), carry=plan.carry,
+                                 label="carry")
+            carried = plan_ik(follow, propose(list(poses), "none", tilt=False), models,
+                              np.random.default_rng(1))
+            assert carried.failure is None and carried.tried == 1
+            np.testing.assert_allclose(carried.q, q_carry, atol=0.05)
         else:
             # the dense check's reason (a key pose alone would say "carrying: key pose")
             assert plan.failure is not None and "carrying: in collision" in plan.failure

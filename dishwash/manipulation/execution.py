@@ -225,6 +225,7 @@ class PlanRequest:
     retreat: float = 0.0  # m back along the tcp's approach axis first ("move")
     tilt: bool = True  # may the proposer tilt the object in the air (not a lever on its hinge)
     stream_xy: tuple | None = None  # where the water falls, under the perceived outlet
+    carry: tuple = ()  # for a follow: the carry the reach checked (`IkPlan.carry`)
     label: str = ""
 
 
@@ -241,6 +242,7 @@ class Progress:
     environment: tuple = ()  # MeshBody of the reconstructed environment
     survey: tuple = ()  # the first frames' environment views, before it is built
     grasp: Grasp | None = None
+    carry: tuple = ()  # the carry the reach checked with the grasp (`IkPlan.carry`)
     failure: Failure | None = None  # the first
     failures: tuple = ()  # all of them
     log: tuple = ()  # (time, text)
@@ -488,7 +490,8 @@ class PolicyExecutor(LeafSystem):
             return self._reach(context, p, t, q_end)
         if phase == "reach" and p.request.grasps and p.request.grasps[0].push:
             plan = self._plan.Eval(context)  # a push: the hand is closed already
-            return self._follow(context, replace(p, grasp=getattr(plan, "grasp", None)), t,
+            return self._follow(context, replace(p, grasp=getattr(plan, "grasp", None),
+                                                 carry=getattr(plan, "carry", ())), t,
                                 q_end, k + 1)
         if phase == "reach":
             request = self._request(p, t, q_end, kind="hold", opening=0.0,
@@ -501,7 +504,8 @@ class PolicyExecutor(LeafSystem):
                 p = p.logged(t, f"grasp on the {prims[k]['object']}: {grasp.width * 1000:.0f} "
                              f"mm wide at {np.round(X_WG.translation(), 3).tolist()}, "
                              f"approach {np.round(X_WG.rotation().col(2), 2).tolist()}")
-            return replace(p, phase="close", step=p.step + 1, request=request, grasp=grasp)
+            return replace(p, phase="close", step=p.step + 1, request=request, grasp=grasp,
+                           carry=getattr(plan, "carry", ()))
         if phase == "close":
             opening = float(self._hand.Eval(context)[0])
             obj = prims[k]["object"]
@@ -605,7 +609,7 @@ class PolicyExecutor(LeafSystem):
                 X_GO=grasp.X_OG.inverse()),
             # a held dish is part of the hand in the planning model; a pushed lever is touched
             touching=() if holds_object(obj) else (obj,), opening=0.0, force=GRASP_FORCE,
-            tilt=holds_object(obj), stream_xy=self._stream(p),
+            tilt=holds_object(obj), stream_xy=self._stream(p), carry=p.carry,
             min_duration=float(prim["end"]) - float(prim["start"]),
             label=f"{obj}: maintain the contact")
         return replace(p, phase="follow", primitive=k, step=p.step + 1, request=request)

@@ -51,6 +51,9 @@ class IkPlan:
     failure: str | None = None
     tried: int = 0
     air: tuple = ()  # for a follow: which of the configurations hold the object in the air
+    # for a reach: the carry it checked, (variant, q): the proposal's (tilt, scale, drop)
+    # and the configurations along its dense poses, for the follow to start from
+    carry: tuple = ()
 
 
 class _Models:
@@ -179,16 +182,19 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                 # pose seeded from the last (a few separate poses can each be reachable
                 # while no one arm motion passes through them all)
                 dense, _ = _dense(proposal.poses, X_OG)
-                _, why = _follow_ik(models, carry, _sliding(dense, X_WG, grasp.push), r.q[-1],
-                                    rng)
+                q_carry, why = _follow_ik(models, carry, _sliding(dense, X_WG, grasp.push),
+                                          r.q[-1], rng)
                 if why:
                     reasons.append(f"carrying: {why}")
                     continue
+            else:
+                q_carry = None
             # the grasp in the request's frame (the start pose is never tilted)
             X_OG = X_ref.inverse().multiply(X_WO).multiply(X_OG)
             logger.info("reach: proposal turn %.0f deg, grasp %d tried", np.degrees(
                 proposal.turn), tried)
-            return IkPlan(request.step, np.asarray(r.q), replace(grasp, X_OG=X_OG), tried=tried)
+            return IkPlan(request.step, np.asarray(r.q), replace(grasp, X_OG=X_OG), tried=tried,
+                          carry=(variant(proposal), q_carry) if q_carry is not None else ())
     counts = Counter(r.split(" at ")[0] if r.startswith("carrying") else r for r in reasons)
     why = "; ".join(f"{n}× {r}" for r, n in counts.most_common(3)) or "no proposal"
     return IkPlan(request.step, failure=f"motion planning: no proposal reaches {request.label} "
@@ -226,13 +232,23 @@ def _dense(key_poses, X_OG: RigidTransform, step: float = 0.03, turn: float = 0.
     return out, air
 
 
-def _follow_ik(models: _Models, model, poses: list, q_start, rng) -> tuple:
+def variant(proposal) -> tuple:
+    """What a proposal changes besides the grip round a symmetry axis (which a chosen grasp
+    already holds): its tilt, the share of the turn and the drop."""
+    return (tuple(np.round(proposal.tilt, 9)), proposal.scale, proposal.drop)
+
+
+def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None) -> tuple:
     """IK along the dense tcp poses, each seeded from the last answer; where that fails or
-    jumps, a multi-start at that pose (the arm changes branch there, and the path planner
-    joins the two by RRT-Connect with the object in the hand). Returns (q, reason)."""
+    jumps, from `seeds[i]` if given (the reach's answer for the same pose), then a
+    multi-start at that pose (the arm changes branch there, and the path planner joins the
+    two by RRT-Connect with the object in the hand). Returns (q, reason)."""
     out, previous = [], np.asarray(q_start)
     for i, X in enumerate(poses):
         r = _solve_path(models, model, [X], previous, rng, starts=1, min_distance=0.0)
+        if seeds is not None and (not r.success
+                                  or np.max(np.abs(r.q[0] - previous)) > MAX_JUMP):
+            r = _solve_path(models, model, [X], seeds[i], rng, starts=1, min_distance=0.0)
         if not r.success or np.max(np.abs(r.q[0] - previous)) > MAX_JUMP:
             r = _solve_path(models, model, [X], previous, rng, starts=4, min_distance=0.0)
         if not r.success:
@@ -246,11 +262,16 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
     grasp = request.grasps[0]
     model = models.get(_without_held(request.bodies), request.touching, grasp.width)
     reasons = []
-    for n, proposal in enumerate(proposals[:MAX_TRIES]):
+    checked, q_checked = request.carry or (None, None)
+    # the one the reach checked first, from the configurations it found
+    proposals = sorted(proposals[:MAX_TRIES], key=lambda p: variant(p) != checked)
+    for n, proposal in enumerate(proposals):
         X_OG = proposal.grip().multiply(grasp.X_OG)
         poses, air = _dense(proposal.poses, X_OG)
         poses = _sliding(poses, poses[0], grasp.push)
-        q, why = _follow_ik(models, model, poses, request.q_start, rng)
+        seeds = q_checked if (variant(proposal) == checked and q_checked is not None
+                              and len(q_checked) == len(poses)) else None
+        q, why = _follow_ik(models, model, poses, request.q_start, rng, seeds)
         if q is not None:
             return IkPlan(request.step, q, grasp, tried=n + 1, air=tuple(air))
         reasons.append(why)
