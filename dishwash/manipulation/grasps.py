@@ -116,9 +116,11 @@ def _directions(n: int) -> np.ndarray:
     return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
 
 
-def _hand_boxes(opening: float, bodies: tuple) -> tuple:
-    """The collision boxes of the hand model's `bodies` at `opening` as (X_TB, size), in
-    the tcp frame T."""
+@functools.cache
+def _finger_boxes(opening: float) -> tuple:
+    """The fingers' collision boxes at `opening` as (X_TB, size), in the tcp frame T, from
+    the hand's model (its fingers bend 45 degrees: the links above the pads stand 3-5 cm
+    to the side of them along the tcp's x)."""
     plant = MultibodyPlant(0.0)
     scene_graph = SceneGraph()
     plant.RegisterAsSourceForSceneGraph(scene_graph)
@@ -130,7 +132,7 @@ def _hand_boxes(opening: float, bodies: tuple) -> tuple:
     inspector = scene_graph.model_inspector()
     X_WT = plant.GetFrameByName("tcp").CalcPoseInWorld(context)
     out = []
-    for name in bodies:
+    for name in ("fr3_leftfinger", "fr3_rightfinger"):
         body = plant.GetBodyByName(name)
         X_TB = X_WT.InvertAndCompose(plant.EvalBodyPoseInWorld(context, body))
         for g in plant.GetCollisionGeometriesForBody(body):
@@ -139,13 +141,6 @@ def _hand_boxes(opening: float, bodies: tuple) -> tuple:
                 out.append((X_TB.multiply(inspector.GetPoseInFrame(g)),
                             np.array([shape.width(), shape.depth(), shape.height()])))
     return tuple(out)
-
-
-@functools.cache
-def _finger_boxes(opening: float) -> tuple:
-    """The fingers' boxes (see `_hand_boxes`): they bend 45 degrees, so the links above
-    the pads stand 3-5 cm to the side of them along the tcp's x."""
-    return _hand_boxes(opening, ("fr3_leftfinger", "fr3_rightfinger"))
 
 
 def _box_points(X: RigidTransform, size: np.ndarray) -> np.ndarray:
@@ -223,26 +218,28 @@ def grasps_at(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, *, axes: i
         if any(np.linalg.norm(centre - s) < 1e-3 and abs(line @ a) > 0.98 for s, a in seen):
             continue
         seen.append((centre, line))
+        fingers = _finger_points(approach_opening(width))
         # The fingers bend to the tcp's +x: the hand turned half a turn about its approach
         # (the closing axis reversed) puts the wrist on the other side of the pads.
-        for axis, k in itertools.product((line, -line), range(approaches)):
+        for axis in (line, -line):
             u = np.cross(axis, [0.0, 0.0, 1.0] if abs(axis[2]) < 0.9 else [1.0, 0.0, 0.0])
             u /= np.linalg.norm(u)
             v = np.cross(axis, u)
-            a = np.cos(2 * np.pi * k / approaches) * u + np.sin(2 * np.pi * k / approaches) * v
-            R = RotationMatrix(np.column_stack([np.cross(axis, a), axis, a]))
-            X_OG = RigidTransform(R, centre)
-            fingers = _finger_points(approach_opening(width))
-            path = np.vstack([X_OG.multiply((fingers - [0, 0, d]).T).T
-                              for d in np.linspace(0.0, APPROACH, 7)])
-            if query.distance(path).min() < FINGER_CLEARANCE:
-                continue
-            # the fingertips (2 cm past the tcp) should stay clear of what the object
-            # stands on: its frame's origin is at its base
-            tip = float((centre + TIP * a) @ -down_O)
-            score = (float(a @ down_O) + 0.5 * alignment - 10.0 * np.linalg.norm(centre - c)
-                     - 20.0 * max(0.0, TIP_HEIGHT - tip))
-            out.append(Grasp(X_OG, float(width), score))
+            for k in range(approaches):
+                a = (np.cos(2 * np.pi * k / approaches) * u
+                     + np.sin(2 * np.pi * k / approaches) * v)
+                R = RotationMatrix(np.column_stack([np.cross(axis, a), axis, a]))
+                X_OG = RigidTransform(R, centre)
+                path = np.vstack([X_OG.multiply((fingers - [0, 0, d]).T).T
+                                  for d in np.linspace(0.0, APPROACH, 7)])
+                if query.distance(path).min() < FINGER_CLEARANCE:
+                    continue
+                # the fingertips (2 cm past the tcp) should stay clear of what the object
+                # stands on: its frame's origin is at its base
+                tip = float((centre + TIP * a) @ -down_O)
+                score = (float(a @ down_O) + 0.5 * alignment - 10.0 * np.linalg.norm(centre - c)
+                         - 20.0 * max(0.0, TIP_HEIGHT - tip))
+                out.append(Grasp(X_OG, float(width), score))
     return diverse(sorted(out, key=lambda g: -g.score))[:limit]
 
 

@@ -194,7 +194,7 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
             logger.info("reach: proposal turn %.0f deg, grasp %d tried", np.degrees(
                 proposal.turn), tried)
             return IkPlan(request.step, np.asarray(r.q), replace(grasp, X_OG=X_OG), tried=tried,
-                          carry=(variant(proposal), q_carry) if q_carry is not None else ())
+                          carry=(proposal.variant, q_carry) if q_carry is not None else ())
     counts = Counter(r.split(" at ")[0] if r.startswith("carrying") else r for r in reasons)
     why = "; ".join(f"{n}× {r}" for r, n in counts.most_common(3)) or "no proposal"
     return IkPlan(request.step, failure=f"motion planning: no proposal reaches {request.label} "
@@ -232,24 +232,21 @@ def _dense(key_poses, X_OG: RigidTransform, step: float = 0.03, turn: float = 0.
     return out, air
 
 
-def variant(proposal) -> tuple:
-    """What a proposal changes besides the grip round a symmetry axis (which a chosen grasp
-    already holds): its tilt, the share of the turn and the drop."""
-    return (tuple(np.round(proposal.tilt, 9)), proposal.scale, proposal.drop)
-
-
 def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None) -> tuple:
     """IK along the dense tcp poses, each seeded from the last answer; where that fails or
     jumps, from `seeds[i]` if given (the reach's answer for the same pose), then a
     multi-start at that pose (the arm changes branch there, and the path planner joins the
     two by RRT-Connect with the object in the hand). Returns (q, reason)."""
     out, previous = [], np.asarray(q_start)
+
+    def off_branch(r) -> bool:
+        return not r.success or np.max(np.abs(r.q[0] - previous)) > MAX_JUMP
+
     for i, X in enumerate(poses):
         r = _solve_path(models, model, [X], previous, rng, starts=1, min_distance=0.0)
-        if seeds is not None and (not r.success
-                                  or np.max(np.abs(r.q[0] - previous)) > MAX_JUMP):
+        if seeds is not None and off_branch(r):
             r = _solve_path(models, model, [X], seeds[i], rng, starts=1, min_distance=0.0)
-        if not r.success or np.max(np.abs(r.q[0] - previous)) > MAX_JUMP:
+        if off_branch(r):
             r = _solve_path(models, model, [X], previous, rng, starts=4, min_distance=0.0)
         if not r.success:
             return None, f"{r.reason.split(': ', 1)[-1]} at key pose {i}"
@@ -264,12 +261,12 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
     reasons = []
     checked, q_checked = request.carry or (None, None)
     # the one the reach checked first, from the configurations it found
-    proposals = sorted(proposals[:MAX_TRIES], key=lambda p: variant(p) != checked)
+    proposals = sorted(proposals[:MAX_TRIES], key=lambda p: p.variant != checked)
     for n, proposal in enumerate(proposals):
         X_OG = proposal.grip().multiply(grasp.X_OG)
         poses, air = _dense(proposal.poses, X_OG)
         poses = _sliding(poses, poses[0], grasp.push)
-        seeds = q_checked if (variant(proposal) == checked and q_checked is not None
+        seeds = q_checked if (proposal.variant == checked and q_checked is not None
                               and len(q_checked) == len(poses)) else None
         q, why = _follow_ik(models, model, poses, request.q_start, rng, seeds)
         if q is not None:

@@ -72,6 +72,12 @@ class Proposal:
         return (TURN_WEIGHT * abs(np.arctan2(np.sin(self.turn), np.cos(self.turn)))
                 + sum(map(abs, self.tilt)) + 2.0 * (1.0 - self.scale) + 3.0 * self.drop)
 
+    @property
+    def variant(self) -> tuple:
+        """What the proposal changes besides the grip round the symmetry axis (which a
+        chosen grasp already holds): its tilt, the share of the turn and the drop."""
+        return (tuple(np.round(self.tilt, 9)), self.scale, self.drop)
+
     def grip(self) -> RigidTransform:
         """X_OO': the frame the grasp is given in, turned about the symmetry axis."""
         return RigidTransform(RotationMatrix.MakeZRotation(self.turn))
