@@ -3,7 +3,7 @@ import pytest
 from pydrake.math import RigidTransform, RollPitchYaw
 
 from dishwash.vision.fusion import Cloud
-from dishwash.vision.pose import IcpPoseEstimator, PoseEstimate, add_s, estimate_pose
+from dishwash.vision.pose import IcpPoseEstimator, PoseEstimate, add_s, estimate_pose, refine
 from dishwash.world.dishes import DISHES, profile_mesh
 
 
@@ -49,6 +49,19 @@ def test_lost_tracking_restarts_globally():
     est = estimate_pose(model, _observe(model, X, rng), far)
     dense = _model("yellow_cup", 30000, seed=5).points
     assert not est.tracked and add_s(dense, est.X_WO, X) < 0.003
+
+
+def test_icp_gives_the_same_pose_every_time():
+    # On two threads Open3D's ICP sums in a varying order: the same call differed in the
+    # last bits, and a planner downstream made different plans from it.
+    rng = np.random.default_rng(3)
+    model = _model("blue_bowl", 20000)
+    X = RigidTransform(RollPitchYaw(0.05, 0.02, 0.3), [0.3, 0.1, 0.9])
+    observed = _observe(model, X, rng, noise=0.002)
+    start = RigidTransform([0.3, 0.1, 0.9]).GetAsMatrix4()
+    first = refine(model, observed, start)[0]
+    for _ in range(15):
+        assert np.array_equal(refine(model, observed, start)[0], first)
 
 
 def test_add_s_ignores_symmetry():

@@ -10,6 +10,7 @@ axis: tracking keeps the one closest to the previous estimate, and scores (ADD-S
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +39,25 @@ class PoseEstimate:
 MIN_FITNESS = 0.6
 
 
+def _one_thread(f):
+    """Runs `f` with Open3D on one thread. Its ICP sums the correspondences in parallel, so
+    on two threads the same call gives poses that differ in the last bits from run to run
+    (measured: up to 3e-16 over 20 calls), and RANSAC with correspondence checkers is
+    nondeterministic in parallel too; the planners downstream turn such differences into
+    different plans. On one thread the same input gives the same pose."""
+
+    @functools.wraps(f)
+    def wrapper(*args, **kwargs):
+        previous = o3d.utility.get_max_threads()
+        o3d.utility.set_max_threads(1)
+        try:
+            return f(*args, **kwargs)
+        finally:
+            o3d.utility.set_max_threads(previous)
+
+    return wrapper
+
+
 def _with_normals(pcd: o3d.geometry.PointCloud, radius: float) -> o3d.geometry.PointCloud:
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))
     return pcd
@@ -48,6 +68,7 @@ def _fpfh(pcd, voxel: float):
         pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
 
 
+@_one_thread
 def global_alignment(model: Cloud, observed: Cloud, voxel: float = 0.005,
                      seed: int = 0) -> np.ndarray:
     """X_WO that roughly maps the model (in O) onto the observed points (in W): centroid
@@ -83,6 +104,7 @@ def _target(model: Cloud, voxel: float) -> o3d.geometry.PointCloud:
     return hit[1]
 
 
+@_one_thread
 def refine(model: Cloud, observed: Cloud, X_init: np.ndarray, threshold: float = 0.01,
            voxel: float = 0.003) -> tuple[np.ndarray, float, float]:
     """Point-to-plane ICP of the observed points onto the model. Returns (X_WO, fitness,
