@@ -11,11 +11,13 @@ import time
 import numpy as np
 import pytest
 import trimesh
+from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.math import RigidTransform, RotationMatrix
 
 from dishwash.manipulation.messages import MeshBody
 from dishwash.manipulation.planning import (
     pose_error,
+    pose_error_about,
     rrt_connect,
     shortcut,
     solve_ik,
@@ -204,6 +206,32 @@ def test_ik_for_a_grasp_filters_the_grasped_object(parts_dir, free_model):
     assert grasping.config_free(Q_KNOWN)
     result = solve_ik(grasping, X_WG, Q_READY, rng=np.random.default_rng(0))
     assert result.success, result.reason
+
+
+def test_ik_may_turn_about_a_free_axis(parts_dir, free_model):
+    """A box where the hand would be at the target: held fixed, the pose is only reachable in
+    collision; free to turn about a line 12 cm beside the tcp (a bowl's axis, held at the
+    rim), the answer puts the line where the target does and the hand elsewhere on its
+    circle."""
+    X = free_model.X_WG(Q_KNOWN)
+    axis = (np.array([0.0, 0.12, 0.0]), np.array([1.0, 0.0, 0.0]))
+    p_W, a_W = X.multiply(axis[0]), X.rotation().multiply(axis[1])
+    turn = RigidTransform(p_W).multiply(RigidTransform(RotationMatrix(
+        AngleAxis(np.pi / 2, a_W)))).multiply(RigidTransform(-p_W))
+    target = turn.multiply(X)
+    box = MeshBody("box", (box_around(parts_dir, "hand_box", target.multiply([0, 0, -0.09]),
+                                      [0.07] * 3),))
+    model = build_planning_model(X_WBase=BASE, bodies=[box])
+    assert model.config_free(Q_KNOWN)
+    fixed = solve_ik(model, target, Q_KNOWN, rng=np.random.default_rng(0), starts=3)
+    assert not fixed.success and fixed.reason == "in collision"
+    free = solve_ik(model, target, Q_KNOWN, free_axis=axis, rng=np.random.default_rng(0),
+                    starts=3)
+    assert free.success, free.reason
+    assert model.config_free(free.q)
+    dp, angle = pose_error_about(model.X_WG(free.q), target, axis)
+    assert dp < 0.004 and angle < 0.04
+    assert pose_error(model.X_WG(free.q), target)[1] > 0.5  # turned away from the box
 
 
 def test_ik_path_is_continuous(free_model):

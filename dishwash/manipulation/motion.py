@@ -94,15 +94,26 @@ def _solve_path(models: _Models, model, poses: list, q_seed, rng, **kw):
     return solve_ik_path(model, poses, q_seed, rng=rng, **kw)
 
 
-def _reachable(models: _Models, model, X_WG, seeds, rng):
-    """Is the tcp pose reachable clear of the kitchen, from any of the seeds (then random
-    starts)?"""
+def _reachable(models: _Models, model, X_WG, seeds, rng, free_axis=None):
+    """Is the tcp pose reachable clear of the kitchen (turned about `free_axis` if given),
+    from any of the seeds (then random starts)?"""
     r = None
     for seed in seeds:
-        r = _solve_path(models, model, [X_WG], seed, rng, starts=2, min_distance=0.0)
+        r = _solve_path(models, model, [X_WG], seed, rng, starts=2, min_distance=0.0,
+                        free_axis=free_axis)
         if r.success:
             return r
     return r
+
+
+def _free_axis(request, grasp: Grasp) -> tuple | None:
+    """For a held object symmetric about its z axis (a bowl): that axis in the tcp frame,
+    (point, direction), about which the carry may turn it (the same bowl, the hand elsewhere
+    round it: under a spout the hand can swing aside). None otherwise."""
+    if request.symmetry != "z" or grasp.push:
+        return None
+    X_GO = grasp.X_OG.inverse()  # a grip round the axis turns about it: the same line
+    return X_GO.translation(), X_GO.rotation().col(2)
 
 
 def _without_held(bodies: tuple) -> tuple:
@@ -172,9 +183,10 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                 carry = models.get(tuple(b for b in _without_held(request.bodies)
                                          if b.name not in request.touching), (),
                                    max(grasp.width, 0.0))
+                axis = _free_axis(request, grasp)
                 bad = next(((k, f) for k, X in enumerate(_subsample(follow, FEASIBILITY_POSES))
                             if not (f := _reachable(models, carry, X, (r.q[-1], request.q_start),
-                                                    rng)).success), None)
+                                                    rng, axis)).success), None)
                 if bad is not None:
                     reasons.append(f"carrying: key pose {bad[0]}: {bad[1].reason}")
                     continue
@@ -183,7 +195,7 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                 # while no one arm motion passes through them all)
                 dense, _ = _dense(proposal.poses, X_OG)
                 q_carry, why = _follow_ik(models, carry, _sliding(dense, X_WG, grasp.push),
-                                          r.q[-1], rng)
+                                          r.q[-1], rng, free_axis=axis)
                 if why:
                     reasons.append(f"carrying: {why}")
                     continue
@@ -232,22 +244,25 @@ def _dense(key_poses, X_OG: RigidTransform, step: float = 0.03, turn: float = 0.
     return out, air
 
 
-def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None) -> tuple:
+def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None,
+               free_axis=None) -> tuple:
     """IK along the dense tcp poses, each seeded from the last answer; where that fails or
     jumps, from `seeds[i]` if given (the reach's answer for the same pose), then a
     multi-start at that pose (the arm changes branch there, and the path planner joins the
-    two by RRT-Connect with the object in the hand). Returns (q, reason)."""
+    two by RRT-Connect with the object in the hand). With `free_axis`, each pose may turn
+    about it (`solve_ik`), the turn chosen near the last answer. Returns (q, reason)."""
     out, previous = [], np.asarray(q_start)
+    kw = dict(min_distance=0.0, free_axis=free_axis)
 
     def off_branch(r) -> bool:
         return not r.success or np.max(np.abs(r.q[0] - previous)) > MAX_JUMP
 
     for i, X in enumerate(poses):
-        r = _solve_path(models, model, [X], previous, rng, starts=1, min_distance=0.0)
+        r = _solve_path(models, model, [X], previous, rng, starts=1, **kw)
         if seeds is not None and off_branch(r):
-            r = _solve_path(models, model, [X], seeds[i], rng, starts=1, min_distance=0.0)
+            r = _solve_path(models, model, [X], seeds[i], rng, starts=1, **kw)
         if off_branch(r):
-            r = _solve_path(models, model, [X], previous, rng, starts=4, min_distance=0.0)
+            r = _solve_path(models, model, [X], previous, rng, starts=4, **kw)
         if not r.success:
             return None, f"{r.reason.split(': ', 1)[-1]} at key pose {i}"
         out.append(np.asarray(r.q[0]))
@@ -268,7 +283,8 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
         poses = _sliding(poses, poses[0], grasp.push)
         seeds = q_checked if (proposal.variant == checked and q_checked is not None
                               and len(q_checked) == len(poses)) else None
-        q, why = _follow_ik(models, model, poses, request.q_start, rng, seeds)
+        q, why = _follow_ik(models, model, poses, request.q_start, rng, seeds,
+                            _free_axis(request, grasp))
         if q is not None:
             return IkPlan(request.step, q, grasp, tried=n + 1, air=tuple(air))
         reasons.append(why)

@@ -87,17 +87,25 @@ class _IkProblem:
 
     def __init__(self, model: PlanningModel, X_WG: RigidTransform, q_nominal: np.ndarray,
                  position_tolerance: float, angle_tolerance: float,
-                 min_distance: float | None):
+                 min_distance: float | None, free_axis: tuple | None = None):
         plant = model.plant
         self.model = model
         self._context = model.diagram.CreateDefaultContext()
         plant_context = plant.GetMyMutableContextFromRoot(self._context)
         ik = InverseKinematics(plant, plant_context, with_joint_limits=True)
         world = plant.world_frame()
-        ik.AddPointToPointDistanceConstraint(model.tcp, np.zeros(3), world, X_WG.translation(),
-                                             0.0, position_tolerance)
-        ik.AddOrientationConstraint(world, X_WG.rotation(), model.tcp, RotationMatrix(),
-                                    angle_tolerance)
+        # The tcp's point p_G and direction a_G (its origin and z axis, or the free axis's
+        # line) go where X_WG puts them; without a free axis the orientation is fixed too.
+        p_G, a_G = free_axis if free_axis is not None else (np.zeros(3), np.array([0, 0, 1.0]))
+        p_W, a_W = X_WG.multiply(p_G), X_WG.rotation().multiply(a_G)
+        ik.AddPointToPointDistanceConstraint(model.tcp, p_G, world, p_W, 0.0,
+                                             position_tolerance)
+        if free_axis is None:
+            ik.AddOrientationConstraint(world, X_WG.rotation(), model.tcp, RotationMatrix(),
+                                        angle_tolerance)
+        else:
+            ik.AddAngleBetweenVectorsConstraint(world, a_W, model.tcp, a_G, 0.0,
+                                                angle_tolerance)
         if min_distance is not None:
             ik.AddMinimumDistanceLowerBoundConstraint(min_distance)
         self._q = ik.q()
@@ -105,11 +113,14 @@ class _IkProblem:
         fingers = model.full_q(np.zeros(7))[model.finger_indices]
         self.prog.AddBoundingBoxConstraint(fingers, fingers, self._q[model.finger_indices])
         # The pose costs pull the answer to the middle of the tolerances; the joint cost (much
-        # lighter) chooses among the arm's redundant solutions the one nearest q_nominal.
-        ik.AddPositionCost(world, X_WG.translation(), model.tcp, np.zeros(3),
-                           _POSITION_WEIGHT * np.eye(3))
-        ik.AddOrientationCost(world, X_WG.rotation(), model.tcp, RotationMatrix(),
-                              _ORIENTATION_WEIGHT)
+        # lighter) chooses among the arm's redundant solutions the one nearest q_nominal
+        # (with a free axis: also the turn about it).
+        ik.AddPositionCost(world, p_W, model.tcp, p_G, _POSITION_WEIGHT * np.eye(3))
+        if free_axis is None:
+            ik.AddOrientationCost(world, X_WG.rotation(), model.tcp, RotationMatrix(),
+                                  _ORIENTATION_WEIGHT)
+        else:
+            ik.AddAngleBetweenVectorsCost(world, a_W, model.tcp, a_G, _ORIENTATION_WEIGHT)
         self.prog.AddQuadraticErrorCost(_JOINT_WEIGHT * np.eye(7), q_nominal,
                                         self._q[model.arm_indices])
         self._options = SolverOptions()
@@ -126,11 +137,24 @@ class _IkProblem:
         return result.is_success(), np.clip(q, self.model.lower, self.model.upper)
 
 
+def pose_error_about(X_WG: RigidTransform, X_WG_desired: RigidTransform,
+                     free_axis: tuple | None) -> tuple[float, float]:
+    """`pose_error`, or with a free axis (p_G, a_G): how far the tcp's line through p_G
+    along a_G is from where X_WG_desired puts it (m at p_G, rad between the directions)."""
+    if free_axis is None:
+        return pose_error(X_WG, X_WG_desired)
+    p_G, a_G = free_axis
+    dp = float(np.linalg.norm(X_WG.multiply(p_G) - X_WG_desired.multiply(p_G)))
+    cos = np.dot(X_WG.rotation().multiply(a_G), X_WG_desired.rotation().multiply(a_G))
+    return dp, float(np.arccos(np.clip(cos / np.dot(a_G, a_G), -1.0, 1.0)))
+
+
 def _check(model: PlanningModel, q: np.ndarray, X_WG: RigidTransform, position_tolerance: float,
-           angle_tolerance: float, min_distance: float) -> str:
-    """'' if q reaches X_WG within the tolerances, is collision-free (the checker) and clear
-    by min_distance (every pair the model checks), else the reason."""
-    dp, angle = pose_error(model.X_WG(q), X_WG)
+           angle_tolerance: float, min_distance: float, free_axis: tuple | None = None) -> str:
+    """'' if q reaches X_WG within the tolerances (about the free axis, if any), is
+    collision-free (the checker) and clear by min_distance (every pair the model checks),
+    else the reason."""
+    dp, angle = pose_error_about(model.X_WG(q), X_WG, free_axis)
     if dp > position_tolerance + _VERIFY_SLACK or angle > angle_tolerance + _VERIFY_SLACK:
         return f"pose error {1e3 * dp:.1f} mm, {np.degrees(angle):.1f} deg"
     if not model.config_free(q) or model.clearance(q, 2 * min_distance) < min_distance:
@@ -141,7 +165,7 @@ def _check(model: PlanningModel, q: np.ndarray, X_WG: RigidTransform, position_t
 def solve_ik(model: PlanningModel, X_WG: RigidTransform, q_seed, *,
              position_tolerance: float = 0.004, angle_tolerance: float = 0.04,
              min_distance: float = 0.005, starts: int = 8,
-             rng: np.random.Generator) -> IkResult:
+             free_axis: tuple | None = None, rng: np.random.Generator) -> IkResult:
     """An arm configuration that puts the hand's tcp frame at X_WG (world), near `q_seed`.
 
     Drake `InverseKinematics` on the model's plant: the tcp within `position_tolerance` (m) of
@@ -161,6 +185,11 @@ def solve_ik(model: PlanningModel, X_WG: RigidTransform, q_seed, *,
     0.5 mm of solver slack, so its answers pass the checker's padded test and can be the ends
     of an `rrt_connect` path planned with the margin.
 
+    `free_axis`, (p_G, a_G): a line in the tcp frame (a point, a unit direction) about which
+    the tcp may turn: the answer puts that line where X_WG puts it, at any angle about it
+    (a held bowl, symmetric about its axis, is the same bowl turned about it), the angle
+    chosen near q_seed by the joint cost.
+
     Reasons on failure: "beyond reach" (farther from the shoulder than the arm reaches; no
     solve is tried), "in collision" (the pose is reachable, but only in collision),
     "unreachable".
@@ -175,24 +204,31 @@ def solve_ik(model: PlanningModel, X_WG: RigidTransform, q_seed, *,
     guesses = [q_seed, *rng.uniform(model.lower, model.upper, size=(starts - 1, 7))]
     start = time.perf_counter()
     distance = np.linalg.norm(X_WG.translation() - model.reach_origin)
+    if free_axis is not None:  # the tcp may be anywhere on its circle round the axis
+        p_G, a_G = (np.asarray(v, float) for v in free_axis)
+        free_axis = (p_G, a_G / np.linalg.norm(a_G))
+        distance -= np.linalg.norm(np.cross(p_G, free_axis[1]))
     if distance > model.reach + position_tolerance:
         return IkResult(None, False, f"beyond reach ({distance:.2f} m > {model.reach:.2f} m)")
     bound = max(min_distance, model.padding + PLANNING_MARGIN) + _SOLVER_SLACK
-    problem = _IkProblem(model, X_WG, q_seed, position_tolerance, angle_tolerance, bound)
+    problem = _IkProblem(model, X_WG, q_seed, position_tolerance, angle_tolerance, bound,
+                         free_axis)
     attempts, reasons = 0, []
     for guess in guesses:
         attempts += 1
         _, q = problem.solve(guess)
         if q is None:
             continue
-        reason = _check(model, q, X_WG, position_tolerance, angle_tolerance, min_distance)
+        reason = _check(model, q, X_WG, position_tolerance, angle_tolerance, min_distance,
+                        free_axis)
         if not reason:
             logger.debug("IK solved in %d attempts, %.0f ms", attempts,
                          1e3 * (time.perf_counter() - start))
             return IkResult(_readonly(q), True, "", attempts)
         reasons.append(reason)
     # Nothing passed: tell "only in collision" from "out of the arm's workspace".
-    free = _IkProblem(model, X_WG, q_seed, position_tolerance, angle_tolerance, None)
+    free = _IkProblem(model, X_WG, q_seed, position_tolerance, angle_tolerance, None,
+                      free_axis)
     reachable = False
     for guess in guesses:
         attempts += 1
@@ -209,10 +245,10 @@ def solve_ik(model: PlanningModel, X_WG: RigidTransform, q_seed, *,
 def solve_ik_path(model: PlanningModel, X_WG_list: Sequence[RigidTransform], q_seed, *,
                   position_tolerance: float = 0.004, angle_tolerance: float = 0.04,
                   min_distance: float = 0.005, starts: int = 8, max_jump: float = 0.5,
-                  rng: np.random.Generator) -> IkPathResult:
+                  free_axis: tuple | None = None, rng: np.random.Generator) -> IkPathResult:
     """Arm configurations (N, 7) for a sequence of N tcp poses: the first pose as `solve_ik`
     (q_seed, then multi-start), every later one seeded from (and kept near) the previous
-    solution only, so the path is continuous. A solution that moves any joint more than
+    solution only, so the path is continuous (`free_axis` as in `solve_ik`). A solution that moves any joint more than
     `max_jump` rad from the previous one is rejected. Fails at the first pose that has no
     solution (`failed_index`)."""
     q_seed = _arm_vector(q_seed, "solve_ik_path: q_seed")
@@ -220,7 +256,7 @@ def solve_ik_path(model: PlanningModel, X_WG_list: Sequence[RigidTransform], q_s
     if not poses:
         raise ValueError("solve_ik_path: no poses")
     kwargs = dict(position_tolerance=position_tolerance, angle_tolerance=angle_tolerance,
-                  min_distance=min_distance, rng=rng)
+                  min_distance=min_distance, free_axis=free_axis, rng=rng)
     path, attempts, previous = [], 0, q_seed
     for i, X_WG in enumerate(poses):
         result = solve_ik(model, X_WG, previous, starts=starts if i == 0 else 1, **kwargs)
