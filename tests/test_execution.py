@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import trimesh
+from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import DiagramBuilder
 
@@ -76,6 +77,39 @@ def test_the_trajectory_follows_the_references_of_the_new_scene():
     np.testing.assert_allclose(poses[-1].X_WO.translation(), [0.33, 0.5, 0.9], atol=1e-9)
     assert poses[-1].touching == ("environment",) and poses[0].touching == ("environment",)
     assert poses[1].touching == ("environment",)  # the instant it lifts off
+
+
+def test_the_outlets_orientation_does_not_turn_the_dish():
+    """The outlet is followed by its position: the stream falls straight down however the
+    spout was posed (perceived 86 degrees off, it had the bowl rinsed upside down)."""
+    axis = np.array([0.64, 0.4, -0.65]) / np.linalg.norm([0.64, 0.4, -0.65])
+    outlet_now = RigidTransform(RotationMatrix(AngleAxis(1.5, axis)), [0.37, 0.05, 1.19])
+    refs_now = {"environment": RigidTransform(), "water": outlet_now, "outlet": outlet_now}
+    refs_demo = {"environment": RigidTransform(), "water": OUTLET_DEMO, "outlet": OUTLET_DEMO}
+    poses = object_trajectory(_maintain(), RigidTransform([0.2, -0.4, 0.9]), refs_now,
+                              refs_demo, "none")
+    shift = outlet_now.translation() - OUTLET_DEMO.translation()
+    for k in poses[2:4]:
+        np.testing.assert_allclose(k.X_WO.translation(), np.array([0.35, 0.03, 0.98]) + shift,
+                                   atol=1e-9)
+        np.testing.assert_allclose(k.X_WO.rotation().matrix(), np.eye(3), atol=1e-9)
+
+
+def test_between_references_the_dish_does_not_swing_away():
+    """A dish lying turned 90 degrees in the new scene is lifted where the demonstration
+    lifted it: halfway, it is halfway between the two, not turned about the world's origin
+    (which swung it 30 cm aside)."""
+    primitive = _maintain()
+    A, lift = RigidTransform([0.2, -0.4, 0.9]), RigidTransform([0.2, -0.4, 1.0])
+    halfway = RigidTransform([0.2, -0.4, 0.95])
+    primitive["parameters"]["waypoints"].insert(1, {"time": 1.25, "X_WO": _m(halfway)})
+    start_now = RigidTransform(RotationMatrix.MakeZRotation(np.pi / 2), [0.25, -0.35, 0.9])
+    refs = {"environment": RigidTransform(), "water": OUTLET_DEMO, "outlet": OUTLET_DEMO}
+    poses = object_trajectory(primitive, start_now, refs, refs, "none")
+    assert [k.time for k in poses][:3] == [1.0, 1.25, 1.5]
+    np.testing.assert_allclose(poses[2].X_WO.translation(), lift.translation(), atol=1e-9)
+    middle = (start_now.translation() + A.translation()) / 2 + [0, 0, 0.05]
+    np.testing.assert_allclose(poses[1].X_WO.translation(), middle, atol=1e-3)
 
 
 def test_a_symmetric_object_is_turned_to_the_demonstrations_angle():

@@ -11,7 +11,8 @@ hand action:
 The object trajectory of a maintained contact is the demonstration's (its key poses),
 carried into this scene by the reference objects it touched there: from the object's own
 latched start pose, through the water outlet while the water touches it, to the
-environment where it is set down; between two references the offset is blended in time.
+environment where it is set down (the outlet by its position only); between two
+references the object is blended in time between the poses each gives.
 The state (current primitive and step, latched poses, the reconstructed scene, the chosen
 grasp, a failure) is abstract and changes only in discrete events, so everything between
 this system and the FrankaPdCommand is computed once per step.
@@ -96,16 +97,24 @@ def stand_as_demonstrated(X_now: RigidTransform, X_demo: RigidTransform) -> Rigi
                           X_now.translation())
 
 
+#: References the object trajectory follows by their position only. The stream falls
+#: straight down wherever the spout points, and the spout's orientation is the least
+#: certain thing perception gives (its ICP pose came out 86 degrees off in the lab): turned
+#: with it, a bowl was to be rinsed upside down.
+POSITION_ONLY = ("water", "outlet")
+
+
 def _anchors(params: dict, X_start_now: RigidTransform, X_start_demo: RigidTransform,
              references_now: dict, references_demo: dict) -> list[tuple[float, RigidTransform]]:
     """(time, X_delta) at the primitive's start and at each contact event whose reference is
-    known in both scenes: X_now = X_delta X_demo there."""
+    known in both scenes: X_now = X_delta X_demo there (a shift only, for POSITION_ONLY)."""
     out = [(None, X_start_now.multiply(X_start_demo.inverse()))]
     for e in params.get("events", []):
         ref = e.get("reference")
         if ref in references_now and ref in references_demo:
-            out.append((float(e["time"]), references_now[ref].multiply(
-                references_demo[ref].inverse())))
+            now, demo = references_now[ref], references_demo[ref]
+            out.append((float(e["time"]), RigidTransform(now.translation() - demo.translation())
+                        if ref in POSITION_ONLY else now.multiply(demo.inverse())))
     return out
 
 
@@ -167,12 +176,12 @@ def object_trajectory(primitive: dict, X_WO_now: RigidTransform, references_now:
     for t, X in demo:
         k = int(np.searchsorted(times, t, side="right")) - 1
         if k >= len(anchors) - 1:
-            delta = anchors[-1][1]
-        else:
+            X_now = anchors[-1][1].multiply(X)
+        else:  # between the poses the two references give (a blend of the offsets
+            # themselves would turn about the world's origin, swinging the object away)
             (t0, D0), (t1, D1) = anchors[k], anchors[k + 1]
-            delta = interpolate(D0, D1, (t - t0) / max(t1 - t0, 1e-9))
-        out.append(KeyPose(t, delta.multiply(X), _touching(events, t, params.get(
-            "contact_set_start", []))))
+            X_now = interpolate(D0.multiply(X), D1.multiply(X), (t - t0) / max(t1 - t0, 1e-9))
+        out.append(KeyPose(t, X_now, _touching(events, t, params.get("contact_set_start", []))))
     out[0] = KeyPose(out[0].time, X_now0, out[0].touching)
     return out
 
