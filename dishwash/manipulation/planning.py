@@ -248,9 +248,9 @@ def solve_ik_path(model: PlanningModel, X_WG_list: Sequence[RigidTransform], q_s
                   free_axis: tuple | None = None, rng: np.random.Generator) -> IkPathResult:
     """Arm configurations (N, 7) for a sequence of N tcp poses: the first pose as `solve_ik`
     (q_seed, then multi-start), every later one seeded from (and kept near) the previous
-    solution only, so the path is continuous (`free_axis` as in `solve_ik`). A solution that moves any joint more than
-    `max_jump` rad from the previous one is rejected. Fails at the first pose that has no
-    solution (`failed_index`)."""
+    solution only, so the path is continuous (`free_axis` as in `solve_ik`). A solution
+    that moves any joint more than `max_jump` rad from the previous one is rejected. Fails
+    at the first pose that has no solution (`failed_index`)."""
     q_seed = _arm_vector(q_seed, "solve_ik_path: q_seed")
     poses = list(X_WG_list)
     if not poses:
