@@ -208,8 +208,8 @@ def test_tilts_that_move_the_stream_off_the_spot_are_dropped(demo):
     assert sum(not any(p.tilt) and p.scale == 1.0 and not p.drop for p in out) == TURN_STEPS
 
 
-def _request(poses, symmetry="z", tilt=True, step=4) -> PlanRequest:
-    return PlanRequest(step=step, kind="follow", poses=tuple(poses), symmetry=symmetry,
+def _request(poses, symmetry="z", tilt=True, step=4, kind="reach") -> PlanRequest:
+    return PlanRequest(step=step, kind=kind, poses=tuple(poses), symmetry=symmetry,
                        tilt=tilt, stream_xy=tuple(STREAM_XY))
 
 
@@ -229,6 +229,15 @@ def test_pose_proposer_system(demo, symmetry, tilt):
                                                             b.drop)
         _same_poses(b.poses, a.poses)
     _same_poses(demo, out[0].poses)
+
+
+def test_a_follow_is_offered_no_turns(demo):
+    """The reach chose where the hand holds a symmetric dish: the follow keeps that grip."""
+    proposer = PoseProposer()
+    context = proposer.CreateDefaultContext()
+    proposer.GetInputPort("request").FixValue(context, _request(demo, "z", kind="follow"))
+    _, out = proposer.GetOutputPort("proposals").Eval(context)
+    assert len(out) == 5 + len(SCALES) + len(DROPS) and all(p.turn == 0.0 for p in out)
 
 
 def test_pose_proposer_without_poses():

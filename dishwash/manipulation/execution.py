@@ -607,12 +607,13 @@ class PolicyExecutor(LeafSystem):
         if grasp is None:
             return self._fail(context, p, t, "grasp", f"no grasp was chosen for the {obj}")
         # The chosen grasp is in the frame the reach planned in (the planner's proposal
-        # turned it about a symmetry axis already).
+        # turned it about a symmetry axis already: the proposer offers a follow no turns;
+        # the IK may still turn a symmetric object about its axis).
         symmetry = self._policy["objects"][obj]["symmetry"]
         poses = object_trajectory(prim, p.poses[obj], self._refs_now(p), self._demo_refs,
                                   symmetry, hinged=not holds_object(obj))
         request = self._request(
-            p, t, q_start, kind="follow", poses=tuple(poses), symmetry="none",
+            p, t, q_start, kind="follow", poses=tuple(poses), symmetry=symmetry,
             grasps=(grasp,), bodies=self._bodies(
                 p, p.poses, held=obj if holds_object(obj) else None,
                 X_GO=grasp.X_OG.inverse()),

@@ -209,5 +209,8 @@ class PoseProposer(LeafSystem):
 
     def _calc(self, context, output) -> None:
         r = self._request.Eval(context)
+        # Turns about the symmetry axis choose where the hand holds the object: a follow
+        # carries it in the grip the reach chose (and the IK turns it about the axis).
+        symmetry = r.symmetry if r.kind != "follow" else "none"
         output.set_value(self._memo.get(step_key(r), lambda: (r.step, propose(
-            list(r.poses), r.symmetry, stream_xy=r.stream_xy, tilt=r.tilt) if r.poses else [])))
+            list(r.poses), symmetry, stream_xy=r.stream_xy, tilt=r.tilt) if r.poses else [])))
