@@ -15,7 +15,8 @@ def _files(root):
 GOOD = {
     "task": "wash_bowl",
     "objects": {"bowl": {"prompt": "a blue bowl", "symmetry": "z", "model": {
-        "sdf": "bowl.sdf", "visual": "bowl.obj", "parts": ["bowl_part00.obj"]}}},
+        "sdf": "bowl.sdf", "visual": "bowl.obj", "parts": ["bowl_part00.obj"]},
+        "X_WO_model": [[1, 0, 0, 0.2], [0, 1, 0, -0.4], [0, 0, 1, 0.9], [0, 0, 0, 1]]}},
     "environment": {"sdf": "env.sdf", "visual": "env.obj", "parts": ["env_part00.obj"]},
     "primitives": [{"type": "make_contact", "object": "bowl", "start": 1.0, "end": 2.0,
                     "parameters": {"contact_locations_O": [[0.07, 0, 0.05]]}}],
@@ -41,6 +42,11 @@ def test_round_trip(tmp_path):
     (lambda p: p["objects"]["bowl"].update(symmetry="x"), "objects.bowl: field 'symmetry'"),
     (lambda p: p["objects"]["bowl"]["model"].update(sdf="nope.sdf"),
      "objects.bowl.model: field 'sdf'"),
+    (lambda p: p["objects"]["bowl"].pop("X_WO_model"), "objects.bowl: missing field 'X_WO_model'"),
+    (lambda p: p["objects"]["bowl"].update(X_WO_model=[[1, 0, 0]]),
+     "objects.bowl: field 'X_WO_model' must be a 4x4 matrix"),
+    (lambda p: p["objects"]["bowl"]["X_WO_model"][0].__setitem__(0, 2),
+     "objects.bowl: field 'X_WO_model' is not a rigid transform"),
     (lambda p: p.update(version="1"), "field 'version' must be int"),
     (lambda p: p.update(schema="other"), "field 'schema'"),
 ])

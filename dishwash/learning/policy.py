@@ -5,7 +5,8 @@ Schema (version 1)::
 
     {"schema": "dishwash-policy", "version": 1, "task": str,
      "objects": {name: {"prompt": str, "model": {"sdf": str, "visual": str,
-                                                  "parts": [str]}, "symmetry": "z" | "none"}},
+                                                  "parts": [str]}, "symmetry": "z" | "none",
+                       "X_WO_model": 4x4}},
      "environment": {"sdf": str, "visual": str, "parts": [str]},
      "primitives": [{"type": "make_contact" | "maintain_contact" | "break_contact",
                      "object": str, "start": float, "end": float,
@@ -22,6 +23,8 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
+
+import numpy as np
 
 from dishwash.fileio import publish_dir, staging_dir
 
@@ -55,6 +58,20 @@ def _check_model(model, root: Path, where: str) -> None:
             raise PolicyError(f"{where}: field 'parts[{i}]': {root / str(rel)} does not exist")
 
 
+def _check_pose(value, where: str, key: str) -> None:
+    """A 4x4 rigid transform (nested lists of numbers, the rotation orthonormal)."""
+    try:
+        X = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        X = None
+    if X is None or X.shape != (4, 4) or not np.all(np.isfinite(X)):
+        raise PolicyError(f"{where}: field '{key}' must be a 4x4 matrix of numbers")
+    R = X[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0 or \
+            not np.allclose(X[3], [0, 0, 0, 1]):
+        raise PolicyError(f"{where}: field '{key}' is not a rigid transform")
+
+
 def validate(policy: dict, root: Path, path: str = "policy.json") -> dict:
     """Checks a policy dict (whose model paths are relative to `root`)."""
     if not isinstance(policy, dict):
@@ -71,6 +88,7 @@ def validate(policy: dict, root: Path, path: str = "policy.json") -> dict:
         _check_model(_require(obj, "model", dict, where), root, f"{where}.model")
         if _require(obj, "symmetry", str, where) not in SYMMETRIES:
             raise PolicyError(f"{where}: field 'symmetry' must be one of {SYMMETRIES}")
+        _check_pose(_require(obj, "X_WO_model", list, where), where, "X_WO_model")
     _check_model(_require(policy, "environment", dict, path), root, f"{path}: environment")
     for i, p in enumerate(_require(policy, "primitives", list, path)):
         where = f"{path}: primitives[{i}]"

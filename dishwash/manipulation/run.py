@@ -96,9 +96,14 @@ def execution_diagram(policy: dict, root: Path, scenario: Scenario, *, segmenter
     prompts = prompts_for(policy, prompts)
     models = {o: model_cloud(root / v["model"]["visual"], seed=seed)
               for o, v in policy["objects"].items()}
+    # Where each object stood in the demonstration: breaks the ties of a global alignment
+    # (a spout seen by 58 points fits as well turned 45 degrees; posed so, the outlet turned
+    # the rinse and cut the reconstructed faucet where it was not)
     priors = {}
     for prim in policy["primitives"]:
         priors.setdefault(prim["object"], matrix(prim["parameters"]["X_WO_start"]))
+    for o, v in policy["objects"].items():
+        priors.setdefault(o, matrix(v["X_WO_model"]))
     perception = builder.AddNamedSystem("perception", ScenePerception(
         cams, make_segmenter(segmenter, gsam_weights=gsam_weights), prompts, models,
         kitchen.X_WRobotBase,
