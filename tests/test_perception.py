@@ -276,7 +276,7 @@ def _environment_points(observation) -> np.ndarray:
 def test_perceive_environment_is_the_rest(synthetic, observation):
     points = _environment_points(observation)
     assert (np.abs(points[:, 2] - 0.9) < 0.005).sum() > 500  # the table top
-    for name in ("bowl", "lever", "outlet"):
+    for name in ("bowl", "lever"):  # the outlet stays (the test below)
         assert synthetic.distance(name, points).min() > 0.01, name
 
 
@@ -345,3 +345,11 @@ def test_perceive_environment_views_leave_out_the_objects_and_the_robot(syntheti
     assert (kept[:, 0] <= 0.5).all()
     assert synthetic.distance("bowl", kept).min() > 0.03
     assert (np.abs(kept[:, 2] - 0.9) < 0.005).sum() > 500
+
+
+def test_perceive_environment_views_keep_the_outlet(synthetic, observation):
+    """The outlet never moves and is no planning body of its own: it stays in the
+    environment (cut out, the spout was in no model); the lever, a body, is left out."""
+    kept = _environment_points(observation)
+    assert (synthetic.distance("outlet", kept) < 0.003).sum() > 20
+    assert synthetic.distance("lever", kept).min() > 0.005

@@ -35,7 +35,12 @@ from pydrake.systems.framework import LeafSystem
 from dishwash.learning.waypoints import interpolate
 from dishwash.manipulation.grasps import Grasp, grasps_at, push_contacts
 from dishwash.manipulation.messages import MeshBody, TimedTrajectory
-from dishwash.manipulation.perception import FIXTURE_CLEARANCE, FIXTURES, flatten_supports
+from dishwash.manipulation.perception import (
+    FIXTURE_CLEARANCE,
+    FIXTURES,
+    IN_ENVIRONMENT,
+    flatten_supports,
+)
 from dishwash.manipulation.proposals import KeyPose
 from dishwash.vision.fusion import tsdf_fuse
 from dishwash.vision.models import PLANNING_PARTS, build_meshes, environment_model
@@ -43,7 +48,7 @@ from dishwash.world.fr3 import HAND_MAX_OPENING
 
 logger = logging.getLogger(__name__)
 
-FIXED = ("outlet",)  # objects that never move
+FIXED = IN_ENVIRONMENT  # objects that never move (part of the reconstructed environment)
 FAILURES = ("pose_estimation", "motion_planning", "grasp", "other")
 TRIM = 0.015  # m: environment mesh faces farther than this from its cloud are not there
 SURVEY_FRAMES = 5  # camera frames fused into the environment model
@@ -427,7 +432,7 @@ class PolicyExecutor(LeafSystem):
                 X_GO: RigidTransform | None = None) -> tuple:
         out = list(p.environment)
         for name, X in poses.items():
-            if name == held or name == "outlet":
+            if name == held or name in FIXED:
                 continue
             out.append(MeshBody(name, self._parts[name], X, "world"))
         if held is not None and holds_object(held):

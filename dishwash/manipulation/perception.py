@@ -41,6 +41,9 @@ OBJECT_CLEARANCE = 0.035  # m of the scene around each object left out of the en
 # under its spout, and a hole that wide round it would be filled by the surface
 # reconstruction with a guess where the fingers go.
 FIXTURES = ("lever", "outlet")
+# Fixtures that never move and get no planning body of their own: they stay in the
+# reconstructed environment (cut out of it, the spout was in no model, and the arm hit it).
+IN_ENVIRONMENT = ("outlet",)
 FIXTURE_CLEARANCE = 0.012
 MASK_GROWTH = 2  # px
 MIN_POINTS = 30  # an object seen with fewer points is not seen
@@ -163,6 +166,8 @@ def perceive(views: dict[str, tuple[np.ndarray, np.ndarray]], cameras: list[Came
     # Each object as seen, and as posed (its model covers what the segmentation missed).
     objects = []
     for name, cloud in clouds.items():
+        if name in IN_ENVIRONMENT:
+            continue
         if name in poses:
             model = models[name]
             cloud = Cloud.concatenate([cloud, Cloud(
@@ -176,8 +181,9 @@ def perceive(views: dict[str, tuple[np.ndarray, np.ndarray]], cameras: list[Came
 def _environment_views(views: dict, cameras: list[CameraInfo], masks: dict, objects: list,
                        robot_near) -> tuple:
     """Each camera's depth without the pixels on the robot, in any object's segmentation
-    mask (grown by MASK_GROWTH px: a pixel of the lever whose depth came out 3 cm in front
-    of it is still the lever's) or within each (object cloud, clearance) of `objects`."""
+    mask but those IN_ENVIRONMENT (grown by MASK_GROWTH px: a pixel of the lever whose depth
+    came out 3 cm in front of it is still the lever's) or within each (object cloud,
+    clearance) of `objects`."""
     trees = [(cKDTree(cloud.points), clearance) for cloud, clearance in objects]
     grow = np.ones((2 * MASK_GROWTH + 1, 2 * MASK_GROWTH + 1), np.uint8)
     out = []
@@ -185,8 +191,9 @@ def _environment_views(views: dict, cameras: list[CameraInfo], masks: dict, obje
         rgb, depth = views[cam.name]
         depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
         segmented = np.zeros(depth.shape, np.uint8)
-        for mask in masks[cam.name].values():
-            segmented |= np.asarray(mask, bool).astype(np.uint8)
+        for name, mask in masks[cam.name].items():
+            if name not in IN_ENVIRONMENT:
+                segmented |= np.asarray(mask, bool).astype(np.uint8)
         depth[cv2.dilate(segmented, grow).astype(bool)] = 0.0
         valid = (depth > 0).ravel()
         p = pixels_W(depth, cam.K, cam.X_WC)[valid]
