@@ -176,6 +176,9 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
             if not strict.config_free(r.q[0]):  # the coarse convex parts cap a bowl's opening,
                 reasons.append("the approach meets the object")  # so only before it
                 continue
+            if not reach_model.path_free(r.q):  # as the path planner will check it
+                reasons.append("the approach collides between its poses")
+                continue
             follow = _sliding([k.X_WO.multiply(X_OG) for k in proposal.poses[1:]], X_WG,
                               grasp.push)
             if follow:
