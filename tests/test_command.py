@@ -1,10 +1,13 @@
 import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import LogVectorOutput
+from pydrake.trajectories import PiecewisePolynomial
 
 from dishwash.manipulation.command import (
+    LOAD_TIME,
+    MAX_OFFSET,
     PERIOD,
     FrankaPdCommand,
     fr3_rate_limits,
@@ -192,8 +195,11 @@ def test_franka_pd_command_ports_initial_state_and_no_feedthrough():
     np.testing.assert_allclose(command.GetOutputPort("hand.force_limit").Eval(context), [40.0])
     names = [command.get_output_port(i).get_name() for i in range(command.num_output_ports())]
     assert names == ["fr3.position", "fr3.velocity", "hand.position", "hand.force_limit"]
-    assert not any(command.HasDirectFeedthrough(0, i) for i in range(len(names)))
-    assert context.num_discrete_state_groups() == 2
+    assert not any(command.HasDirectFeedthrough(j, i) for i in range(len(names))
+                   for j in range(command.num_input_ports()))
+    assert [command.get_input_port(i).get_name() for i in range(command.num_input_ports())] \
+        == ["trajectory", "fr3.position_measured"]
+    assert context.num_discrete_state_groups() == 3  # command, hand, load offset
     assert context.get_discrete_state(0).size() == 21
     with pytest.raises(ValueError, match="q0"):
         FrankaPdCommand(np.zeros(6))
@@ -232,3 +238,40 @@ def test_at_the_tracking_limits_the_pd_arm_keeps_up_with_its_command():
     assert _lag_on_the_station(ACCELERATION_LIMIT) > 0.1
     limits = tracking_acceleration_limits()
     assert (limits <= ACCELERATION_LIMIT).all() and limits[1] < limits[6]
+
+
+class _SaggingArm(LeafSystem):
+    """An arm that follows its command exactly, `sag` rad short of it (a load its gravity
+    compensation does not know)."""
+
+    def __init__(self, sag):
+        super().__init__()
+        self._sag = np.asarray(sag, float)
+        self._command = self.DeclareVectorInputPort("fr3.position", 7)
+        self.DeclareVectorOutputPort(
+            "fr3.position_measured", 7,
+            lambda context, out: out.SetFromVector(self._command.Eval(context) - self._sag))
+
+
+@pytest.mark.parametrize("sag, left", [(0.08, 0.0), (0.4, 0.4 - MAX_OFFSET)])
+def test_a_load_the_arm_does_not_know_is_taken_out(sag, left):
+    """Held still at Q_READY with a load: the measured position comes to the desired one
+    within a few time constants (up to `MAX_OFFSET`), the stream within every limit."""
+    builder = DiagramBuilder()
+    command = builder.AddSystem(FrankaPdCommand(Q_READY))
+    arm = builder.AddSystem(_SaggingArm(np.full(7, sag)))
+    builder.Connect(command.GetOutputPort("fr3.position"), arm.GetInputPort("fr3.position"))
+    builder.Connect(arm.GetOutputPort("fr3.position_measured"),
+                    command.GetInputPort("fr3.position_measured"))
+    log = LogVectorOutput(arm.GetOutputPort("fr3.position_measured"), builder, PERIOD)
+    commanded = LogVectorOutput(command.GetOutputPort("fr3.position"), builder, PERIOD)
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    still = PiecewisePolynomial.FirstOrderHold([0.0, 1.0], np.column_stack([Q_READY] * 2))
+    command.GetInputPort("trajectory").FixValue(command.GetMyMutableContextFromRoot(context),
+                                                TimedTrajectory(step=1, trajectory=still))
+    Simulator(diagram, context).AdvanceTo(8 * LOAD_TIME)
+    measured = log.FindLog(context).data().T
+    np.testing.assert_allclose(measured[-1], Q_READY - left, atol=2e-3)
+    assert np.abs(measured[0] - (Q_READY - sag)).max() < 1e-9  # it did sag at first
+    assert limit_violations(commanded.FindLog(context).data().T)["total"] == 0

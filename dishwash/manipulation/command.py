@@ -39,6 +39,11 @@ logger = logging.getLogger(__name__)
 
 #: The FR3's command period (s).
 PERIOD = 0.001
+#: Time constant (s) of the load offset's integral, and the largest offset (rad) per joint:
+#: 0.4 s stays well inside the PD arm's own bandwidth (about 5 rad/s at the shoulder); 0.25
+#: rad is 10 Nm at the shoulder's 40 Nm/rad, about 1.5 kg at arm's length.
+LOAD_TIME = 0.4
+MAX_OFFSET = 0.25
 
 
 @dataclass(frozen=True, eq=False)
@@ -175,6 +180,7 @@ class FrankaPdCommand(LeafSystem):
         name: FrankaPdCommand
         input_ports:
         - trajectory
+        - fr3.position_measured
         output_ports:
         - fr3.position
         - fr3.velocity
@@ -185,7 +191,18 @@ class FrankaPdCommand(LeafSystem):
     is output (one period ahead) and passes them through `jerk_limited_step`: `fr3.position`
     and `fr3.velocity` are the command's position and velocity, within the FR3's position,
     velocity, acceleration and jerk limits. The hand gets the trajectory's opening (m) and force
-    (N). A TimedTrajectory without a trajectory (a failure) holds the last commanded position
+    (N).
+
+    Load: the PD arm's gravity compensation knows the robot, not what it holds. With
+    Polymetis' soft gains a bowl of water held at arm's length sags it centimetres below its
+    command, into the sink it is carried over. Where `fr3.position_measured` is connected,
+    the desired positions are offset by the integral of the gap between them and the
+    measured ones (time constant `load_time`, each joint's offset within `max_offset` rad):
+    the sag of a steady load goes in about a second, and a load let go of is let go as
+    slowly. The offset is applied before the rate limits, so the stream stays within them;
+    while a failure is held it is kept as it is.
+
+    A TimedTrajectory without a trajectory (a failure) holds the last commanded position
     (braking to rest first if it arrives mid-motion) and the last hand command. The outputs come
     from the discrete state only (no direct feedthrough). The command starts at rest at `q0`
     (default: Q_READY), or at `set_initial`'s q.
@@ -193,10 +210,15 @@ class FrankaPdCommand(LeafSystem):
 
     def __init__(self, q0: np.ndarray | None = None, *, limits: RateLimits | None = None,
                  gains: TrackerGains = TrackerGains(), opening: float = 0.08,
-                 force: float = 40.0):
+                 force: float = 40.0, load_time: float = LOAD_TIME,
+                 max_offset: float = MAX_OFFSET):
         super().__init__()
         self._limits = fr3_rate_limits() if limits is None else limits
         self._gains = gains
+        if load_time <= 0 or max_offset < 0:
+            raise ValueError(f"FrankaPdCommand: load_time must be positive and max_offset "
+                             f"at least 0, got {load_time}, {max_offset}")
+        self._load_time, self._max_offset = load_time, max_offset
         n = len(self._limits.lower)
         q0 = np.array(Q_READY if q0 is None else q0, dtype=float)
         if q0.shape != (n,):
@@ -204,9 +226,11 @@ class FrankaPdCommand(LeafSystem):
         self._n = n
         self._trajectory_port = self.DeclareAbstractInputPort(
             "trajectory", AbstractValue.Make(TimedTrajectory()))
+        self._measured = self.DeclareVectorInputPort("fr3.position_measured", n)
         # [q, v, a] of the command, and the hand command [opening, force].
         self._command = self.DeclareDiscreteState(np.concatenate([q0, np.zeros(2 * n)]))
         self._hand = self.DeclareDiscreteState([opening, force])
+        self._offset = self.DeclareDiscreteState(np.zeros(n))  # the load's, in rad
         self.DeclarePeriodicDiscreteUpdateEvent(PERIOD, 0.0, self._update)
         command = {self.discrete_state_ticket(self._command)}
         hand = {self.discrete_state_ticket(self._hand)}
@@ -223,14 +247,21 @@ class FrankaPdCommand(LeafSystem):
     def _update(self, context, discrete_state) -> None:
         message = self._trajectory_port.Eval(context)
         state = context.get_discrete_state(self._command).get_value().reshape(3, self._n)
+        offset = context.get_discrete_state(self._offset).get_value()
         if message.trajectory is None:
-            # Brake (within the limits) and hold wherever the command comes to rest.
-            desired = np.stack([state[0]] * 3)
+            # Brake (within the limits) and hold wherever the command comes to rest (the
+            # load's offset kept as it is: it is in the command already).
+            desired = np.stack([state[0] - offset] * 3)
         else:
             t = context.get_time() + PERIOD
             desired = np.stack([message.q(t - i * PERIOD) for i in range(3)])
             discrete_state.set_value(self._hand, [message.opening, message.force])
-        new = jerk_limited_step(state, desired, self._limits, self._gains)
+            if self._measured.HasValue(context):
+                gap = desired[1] - self._measured.Eval(context)  # where the arm should be now
+                offset = np.clip(offset + PERIOD / self._load_time * gap, -self._max_offset,
+                                 self._max_offset)
+                discrete_state.set_value(self._offset, offset)
+        new = jerk_limited_step(state, desired + offset, self._limits, self._gains)
         discrete_state.set_value(self._command, new.ravel())
 
     def _calc_position(self, context, output: BasicVector) -> None:

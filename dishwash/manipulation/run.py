@@ -137,6 +137,8 @@ def execution_diagram(policy: dict, root: Path, scenario: Scenario, *, segmenter
     builder.Connect(retimer.GetOutputPort("trajectory"), executor.GetInputPort("trajectory"))
     for port in ("fr3.position", "fr3.velocity", "hand.position", "hand.force_limit"):
         builder.Connect(command.GetOutputPort(port), station.GetInputPort(port))
+    builder.Connect(station.GetOutputPort("fr3.position_measured"),
+                    command.GetInputPort("fr3.position_measured"))
     builder.Connect(station.GetOutputPort("world_state"), monitor.GetInputPort("world_state"))
     log = builder.AddNamedSystem("command_log", VectorLogSink(7, publish_period=0.001))
     builder.Connect(command.GetOutputPort("fr3.position"), log.get_input_port())
