@@ -23,7 +23,8 @@ def _policy(tmp_path, **changes):
         (root / f).write_text("")
     model = {"sdf": "m.sdf", "visual": "m.obj", "parts": []}
     policy = {"schema": "dishwash-policy", "version": 1, "task": "wash_bowl",
-              "objects": {o: {"prompt": p, "model": model, "symmetry": "none"}
+              "objects": {o: {"prompt": p, "model": model, "symmetry": "none",
+                              "X_WO_model": np.eye(4).tolist()}
                           for o, p in (("bowl", "a blue bowl"), ("lever", "the blue lever"))},
               "environment": model,
               "primitives": [{"type": "make_contact", "object": "lever", "start": 0.0,

@@ -94,3 +94,9 @@ def test_monitor_in_a_diagram():
     Simulator(diagram, context).AdvanceTo(0.2)
     r = monitor.get_output_port().Eval(monitor.GetMyContextFromRoot(context))
     assert r == dict.fromkeys(r, False)
+    # the dish where it was put, upright, with all its dirt and no water
+    dish = monitor.dish_at_end(monitor.GetMyContextFromRoot(context))
+    placement = station.scenario.dishes[0]
+    np.testing.assert_allclose(dish["xyz"][:2], placement.xyz[:2], atol=0.01)
+    assert dish["tilt_deg"] < 5.0 and dish["water_l"] == 0.0
+    assert dish["dirt_left"] == DISHES[placement.dish].dirt_count

@@ -53,13 +53,14 @@ class RunResult:
     seconds: dict
     sim_time: float
     log: list = field(default_factory=list)
+    dish: dict = field(default_factory=dict)  # the dish at the end (`TaskMonitor.dish_at_end`)
 
     def to_json(self) -> dict:
         return {"success": self.success, "failure": self.failure,
                 "limit_violations": self.limit_violations, "violations": self.violations,
                 "kitchen_collisions": self.kitchen_collisions,
                 "seconds": {k: round(v, 2) for k, v in self.seconds.items()},
-                "sim_time": round(self.sim_time, 3), "log": self.log}
+                "sim_time": round(self.sim_time, 3), "dish": self.dish, "log": self.log}
 
 
 def camera_infos(station, noise: str, seed: int) -> list[CameraInfo]:
@@ -208,6 +209,7 @@ def run(*, policy, scenario: Scenario, segmenter: str = "color", prompts: dict |
         tasks = systems["tasks"]
         success = tasks.GetOutputPort("success").Eval(tasks.GetMyContextFromRoot(context))
         collisions = tasks.kitchen_collisions(tasks.GetMyContextFromRoot(context))
+        dish = tasks.dish_at_end(tasks.GetMyContextFromRoot(context))
         samples = systems["command_log"].FindLog(context).data().T
     failure = status.failure.to_json() if status.failure else None
     if failure is None and timed_out:
@@ -220,4 +222,4 @@ def run(*, policy, scenario: Scenario, segmenter: str = "color", prompts: dict |
     seconds["total"] = time.perf_counter() - t0
     return RunResult({c: bool(success[c]) for c in COLUMNS}, failure, violations["total"],
                      violations, collisions, seconds, float(context.get_time()),
-                     [list(e) for e in status.log])
+                     [list(e) for e in status.log], dish)

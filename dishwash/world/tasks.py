@@ -154,6 +154,20 @@ class TaskMonitor(LeafSystem):
         output.set_value(success(context.get_abstract_state(self._progress).get_value(),
                                  self._task))
 
+    def dish_at_end(self, context) -> dict:
+        """The dish as the checks last saw it: where it is (m), how many dirt spots are
+        left and how much water is in it (litres): what Place and Rinse were decided on."""
+        last = context.get_abstract_state(self._progress).get_value().last
+        if last is None or self._task.dish not in last.X_WO:
+            return {}
+        dish = self._task.dish
+        X = last.X_WO[dish]
+        return {"xyz": [round(float(v), 3) for v in X.translation()],
+                "tilt_deg": round(float(math.degrees(math.acos(min(1.0, max(
+                    -1.0, X.rotation().matrix()[2, 2]))))), 1),
+                "dirt_left": int(last.dirt_left.get(dish, 0)),
+                "water_l": round(1e3 * float(last.water.get(dish, 0.0)), 3)}
+
     def kitchen_collisions(self, context) -> list:
         """[(time, robot body, kitchen part)]: when each unintended touch first happened."""
         return [list(c) for c in context.get_abstract_state(self._progress).get_value()
