@@ -253,10 +253,12 @@ class _SaggingArm(LeafSystem):
             lambda context, out: out.SetFromVector(self._command.Eval(context) - self._sag))
 
 
-@pytest.mark.parametrize("sag, left", [(0.08, 0.0), (0.4, 0.4 - MAX_OFFSET)])
-def test_a_load_the_arm_does_not_know_is_taken_out(sag, left):
-    """Held still at Q_READY with a load: the measured position comes to the desired one
-    within a few time constants (up to `MAX_OFFSET`), the stream within every limit."""
+@pytest.mark.parametrize("sag, carrying, left", [(0.08, True, 0.0), (0.4, True, 0.4 - MAX_OFFSET),
+                                                (0.08, False, 0.08)])
+def test_a_load_the_arm_does_not_know_is_taken_out(sag, carrying, left):
+    """Held still at Q_READY with a load: while carrying, the measured position comes to
+    the desired one within a few time constants (up to `MAX_OFFSET`), the stream within
+    every limit; a trajectory that carries nothing (a push) is not offset."""
     builder = DiagramBuilder()
     command = builder.AddSystem(FrankaPdCommand(Q_READY))
     arm = builder.AddSystem(_SaggingArm(np.full(7, sag)))
@@ -269,7 +271,8 @@ def test_a_load_the_arm_does_not_know_is_taken_out(sag, left):
     context = diagram.CreateDefaultContext()
     still = PiecewisePolynomial.FirstOrderHold([0.0, 1.0], np.column_stack([Q_READY] * 2))
     command.GetInputPort("trajectory").FixValue(command.GetMyMutableContextFromRoot(context),
-                                                TimedTrajectory(step=1, trajectory=still))
+                                                TimedTrajectory(step=1, trajectory=still,
+                                                                carrying=carrying))
     Simulator(diagram, context).AdvanceTo(8 * LOAD_TIME)
     measured = log.FindLog(context).data().T
     np.testing.assert_allclose(measured[-1], Q_READY - left, atol=2e-3)

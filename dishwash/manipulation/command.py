@@ -195,12 +195,13 @@ class FrankaPdCommand(LeafSystem):
 
     Load: the PD arm's gravity compensation knows the robot, not what it holds. With
     Polymetis' soft gains a bowl of water held at arm's length sags it centimetres below its
-    command, into the sink it is carried over. Where `fr3.position_measured` is connected,
-    the desired positions are offset by the integral of the gap between them and the
-    measured ones (time constant `load_time`, each joint's offset within `max_offset` rad):
-    the sag of a steady load goes in about a second, and a load let go of is let go as
-    slowly. The offset is applied before the rate limits, so the stream stays within them;
-    while a failure is held it is kept as it is.
+    command, into the sink it is carried over. While a trajectory is `carrying` and
+    `fr3.position_measured` is connected, the desired positions are offset by the integral
+    of the gap between them and the measured ones (time constant `load_time`, each joint's
+    offset within `max_offset` rad): the sag of a steady load goes in about a second. Other
+    trajectories let the offset decay at the same rate (a push against the lever would wind
+    it up, and the arm would lunge when the lever gave way). The offset is applied before
+    the rate limits, so the stream stays within them; while a failure is held it is kept.
 
     A TimedTrajectory without a trajectory (a failure) holds the last commanded position
     (braking to rest first if it arrives mid-motion) and the last hand command. The outputs come
@@ -256,11 +257,13 @@ class FrankaPdCommand(LeafSystem):
             t = context.get_time() + PERIOD
             desired = np.stack([message.q(t - i * PERIOD) for i in range(3)])
             discrete_state.set_value(self._hand, [message.opening, message.force])
-            if self._measured.HasValue(context):
+            if message.carrying and self._measured.HasValue(context):
                 gap = desired[1] - self._measured.Eval(context)  # where the arm should be now
                 offset = np.clip(offset + PERIOD / self._load_time * gap, -self._max_offset,
                                  self._max_offset)
-                discrete_state.set_value(self._offset, offset)
+            else:  # nothing held (or pushed against: no windup): the offset goes
+                offset = offset * (1.0 - PERIOD / self._load_time)
+            discrete_state.set_value(self._offset, offset)
         new = jerk_limited_step(state, desired + offset, self._limits, self._gains)
         discrete_state.set_value(self._command, new.ravel())
 

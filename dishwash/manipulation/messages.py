@@ -37,6 +37,7 @@ class TimedTrajectory:
     opening: float = 0.08
     force: float = 40.0
     failure: str | None = None
+    carrying: bool = False  # the hand holds an object in the air: FrankaPdCommand's load
 
     @property
     def duration(self) -> float:

@@ -81,6 +81,7 @@ class JointPath:
     opening: float = 0.08
     force: float = 40.0
     failure: str | None = None
+    carrying: bool = False  # the hand holds an object in the air (its load is taken out)
 
     def __post_init__(self):
         waypoints = np.array(self.waypoints, dtype=float, ndmin=2)
@@ -386,7 +387,7 @@ def retime_joint_path(path: JointPath, *, velocity_limits, acceleration_limits,
                       margin: float = MARGIN) -> TimedTrajectory:
     """`ToppraRetimer`'s algorithm: the JointPath's waypoints retimed, as a TimedTrajectory."""
     message = dict(step=path.step, start_time=path.start_time, opening=path.opening,
-                   force=path.force)
+                   force=path.force, carrying=path.carrying)
     if path.failure is not None:
         return TimedTrajectory(**message, failure=path.failure)
     try:
