@@ -6,6 +6,7 @@ from pydrake.systems.primitives import LogVectorOutput
 from pydrake.trajectories import PiecewisePolynomial
 
 from dishwash.manipulation.command import (
+    LIMIT_MARGIN,
     LOAD_TIME,
     MAX_OFFSET,
     PERIOD,
@@ -254,14 +255,17 @@ class _SaggingArm(LeafSystem):
 
 
 @pytest.mark.parametrize("sag, carrying, left", [(0.08, True, 0.0), (0.4, True, 0.4 - MAX_OFFSET),
-                                                (0.08, False, 0.08)])
+                                                (0.08, False, 0.08), ("limit", True, None)])
 def test_a_load_the_arm_does_not_know_is_taken_out(sag, carrying, left):
     """Held still at Q_READY with a load: while carrying, the measured position comes to
     the desired one within a few time constants (up to `MAX_OFFSET`), the stream within
     every limit; a trajectory that carries nothing (a push) is not offset."""
+    q0 = Q_READY.copy()
+    if sag == "limit":  # joint 1 held 1 cm inside its upper limit, sagging 10 cm-rad below
+        q0[0], sag = LIMITS.upper[0] - 0.01, np.eye(7)[0] * 0.1
     builder = DiagramBuilder()
-    command = builder.AddSystem(FrankaPdCommand(Q_READY))
-    arm = builder.AddSystem(_SaggingArm(np.full(7, sag)))
+    command = builder.AddSystem(FrankaPdCommand(q0))
+    arm = builder.AddSystem(_SaggingArm(np.broadcast_to(sag, (7,))))
     builder.Connect(command.GetOutputPort("fr3.position"), arm.GetInputPort("fr3.position"))
     builder.Connect(arm.GetOutputPort("fr3.position_measured"),
                     command.GetInputPort("fr3.position_measured"))
@@ -269,12 +273,17 @@ def test_a_load_the_arm_does_not_know_is_taken_out(sag, carrying, left):
     commanded = LogVectorOutput(command.GetOutputPort("fr3.position"), builder, PERIOD)
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
-    still = PiecewisePolynomial.FirstOrderHold([0.0, 1.0], np.column_stack([Q_READY] * 2))
+    still = PiecewisePolynomial.FirstOrderHold([0.0, 1.0], np.column_stack([q0] * 2))
     command.GetInputPort("trajectory").FixValue(command.GetMyMutableContextFromRoot(context),
                                                 TimedTrajectory(step=1, trajectory=still,
                                                                 carrying=carrying))
     Simulator(diagram, context).AdvanceTo(8 * LOAD_TIME)
     measured = log.FindLog(context).data().T
-    np.testing.assert_allclose(measured[-1], Q_READY - left, atol=2e-3)
-    assert np.abs(measured[0] - (Q_READY - sag)).max() < 1e-9  # it did sag at first
-    assert limit_violations(commanded.FindLog(context).data().T)["total"] == 0
+    stream = commanded.FindLog(context).data().T
+    assert limit_violations(stream)["total"] == 0
+    assert np.abs(measured[0] - (q0 - sag)).max() < 1e-9  # it did sag at first
+    if left is None:  # within LIMIT_MARGIN of the limit already: no offset further on
+        assert LIMITS.upper[0] - q0[0] < LIMIT_MARGIN
+        assert stream[:, 0].max() <= q0[0] + 1e-9
+    else:
+        np.testing.assert_allclose(measured[-1], q0 - left, atol=2e-3)

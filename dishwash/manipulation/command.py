@@ -44,6 +44,8 @@ PERIOD = 0.001
 #: rad is 10 Nm at the shoulder's 40 Nm/rad, about 1.5 kg at arm's length.
 LOAD_TIME = 0.4
 MAX_OFFSET = 0.25
+#: rad: how near a joint limit the load offset may take the command
+LIMIT_MARGIN = 0.05
 
 
 @dataclass(frozen=True, eq=False)
@@ -264,7 +266,11 @@ class FrankaPdCommand(LeafSystem):
             else:  # nothing held (or pushed against: no windup): the offset goes
                 offset = offset * (1.0 - PERIOD / self._load_time)
             discrete_state.set_value(self._offset, offset)
-        new = jerk_limited_step(state, desired + offset, self._limits, self._gains)
+        # The offset never takes a target nearer a joint limit than LIMIT_MARGIN (at the
+        # limit, the tracker's position clamp would break the acceleration and jerk limits).
+        lo, hi = self._limits.lower + LIMIT_MARGIN, self._limits.upper - LIMIT_MARGIN
+        target = np.clip(desired + offset, np.minimum(desired, lo), np.maximum(desired, hi))
+        new = jerk_limited_step(state, target, self._limits, self._gains)
         discrete_state.set_value(self._command, new.ravel())
 
     def _calc_position(self, context, output: BasicVector) -> None:
