@@ -46,6 +46,9 @@ LOAD_TIME = 0.4
 MAX_OFFSET = 0.25
 #: rad: how near a joint limit the load offset may take the command
 LIMIT_MARGIN = 0.05
+#: rad/s: the load offset learns only while every joint's desired speed is below this (a
+#: fast motion's lag is dynamic: integrated, it swung the offset by 0.13 rad in 0.5 s)
+LOAD_SPEED = 0.15
 
 
 @dataclass(frozen=True, eq=False)
@@ -200,7 +203,8 @@ class FrankaPdCommand(LeafSystem):
     command, into the sink it is carried over. While a trajectory is `carrying` and
     `fr3.position_measured` is connected, the desired positions are offset by the integral
     of the gap between them and the measured ones (time constant `load_time`, each joint's
-    offset within `max_offset` rad): the sag of a steady load goes in about a second. Other
+    offset within `max_offset` rad), learnt while the motion is slow (`LOAD_SPEED`) and held
+    while it is fast: the sag of a steady load goes in about a second. Other
     trajectories let the offset decay at the same rate (a push against the lever would wind
     it up, and the arm would lunge when the lever gave way). The offset is applied before
     the rate limits, so the stream stays within them; while a failure is held it is kept.
@@ -259,11 +263,12 @@ class FrankaPdCommand(LeafSystem):
             t = context.get_time() + PERIOD
             desired = np.stack([message.q(t - i * PERIOD) for i in range(3)])
             discrete_state.set_value(self._hand, [message.opening, message.force])
-            if message.carrying and self._measured.HasValue(context):
+            slow = np.max(np.abs(desired[0] - desired[1])) / PERIOD < LOAD_SPEED
+            if message.carrying and slow and self._measured.HasValue(context):
                 gap = desired[1] - self._measured.Eval(context)  # where the arm should be now
                 offset = np.clip(offset + PERIOD / self._load_time * gap, -self._max_offset,
                                  self._max_offset)
-            else:  # nothing held (or pushed against: no windup): the offset goes
+            elif not message.carrying:  # nothing held (or pushed against: no windup)
                 offset = offset * (1.0 - PERIOD / self._load_time)
             discrete_state.set_value(self._offset, offset)
         # The offset never takes a target nearer a joint limit than LIMIT_MARGIN (at the
