@@ -255,25 +255,24 @@ def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None,
     two by RRT-Connect with the object in the hand). With `check_steps` (the follow itself),
     a short step whose straight joint segment collides counts as off the branch too, and
     fails if it stays (the path planner checks every segment at fine resolution and would
-    refuse it; the measured start it joins to the first pose by RRT-Connect itself). With
-    `free_axis`, each pose may turn about it (`solve_ik`), the turn chosen near the last
-    answer. Returns (q, reason)."""
+    refuse it). With `free_axis`, each pose may turn
+    about it (`solve_ik`), the turn chosen near the last answer. Returns (q, reason)."""
     out, previous = [], np.asarray(q_start)
     kw = dict(min_distance=0.0, free_axis=free_axis)
 
-    def off_branch(r, i: int) -> bool:
+    def off_branch(r) -> bool:
         return not r.success or np.max(np.abs(r.q[0] - previous)) > MAX_JUMP or (
-            check_steps and i > 0 and not model.path_free([previous, r.q[0]]))
+            check_steps and not model.path_free([previous, r.q[0]]))
 
     for i, X in enumerate(poses):
         r = _solve_path(models, model, [X], previous, rng, starts=1, **kw)
-        if seeds is not None and off_branch(r, i):
+        if seeds is not None and off_branch(r):
             r = _solve_path(models, model, [X], seeds[i], rng, starts=1, **kw)
-        if off_branch(r, i):
+        if off_branch(r):
             r = _solve_path(models, model, [X], previous, rng, starts=4, **kw)
         if not r.success:
             return None, f"{r.reason.split(': ', 1)[-1]} at key pose {i}"
-        if check_steps and i > 0 and np.max(np.abs(r.q[0] - previous)) <= MAX_JUMP and \
+        if check_steps and np.max(np.abs(r.q[0] - previous)) <= MAX_JUMP and \
                 not model.path_free([previous, r.q[0]]):  # a jump is joined by RRT-Connect
             return None, f"the step to key pose {i} collides"
         out.append(np.asarray(r.q[0]))
