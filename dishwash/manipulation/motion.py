@@ -252,16 +252,13 @@ def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None,
     """IK along the dense tcp poses, each seeded from the last answer; where that fails or
     jumps, from `seeds[i]` if given (the reach's answer for the same pose), then a
     multi-start at that pose (the arm changes branch there, and the path planner joins the
-    two by RRT-Connect with the object in the hand). A short step whose straight joint
-    segment collides counts as off the branch too (the path planner checks every segment
-    at fine resolution and would refuse it). With `free_axis`, each pose may turn
+    two by RRT-Connect with the object in the hand). With `free_axis`, each pose may turn
     about it (`solve_ik`), the turn chosen near the last answer. Returns (q, reason)."""
     out, previous = [], np.asarray(q_start)
     kw = dict(min_distance=0.0, free_axis=free_axis)
 
     def off_branch(r) -> bool:
-        return not r.success or np.max(np.abs(r.q[0] - previous)) > MAX_JUMP or \
-            not model.path_free([previous, r.q[0]])  # as the path planner will check it
+        return not r.success or np.max(np.abs(r.q[0] - previous)) > MAX_JUMP
 
     for i, X in enumerate(poses):
         r = _solve_path(models, model, [X], previous, rng, starts=1, **kw)
@@ -271,9 +268,6 @@ def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None,
             r = _solve_path(models, model, [X], previous, rng, starts=4, **kw)
         if not r.success:
             return None, f"{r.reason.split(': ', 1)[-1]} at key pose {i}"
-        if np.max(np.abs(r.q[0] - previous)) <= MAX_JUMP and not model.path_free(
-                [previous, r.q[0]]):  # a jump is joined by RRT-Connect; a short step is not
-            return None, f"the step to key pose {i} collides"
         out.append(np.asarray(r.q[0]))
         previous = out[-1]
     return np.asarray(out), ""
