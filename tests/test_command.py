@@ -7,6 +7,7 @@ from pydrake.trajectories import PiecewisePolynomial
 
 from dishwash.manipulation.command import (
     LIMIT_MARGIN,
+    LOAD_SPEED,
     LOAD_TIME,
     MAX_OFFSET,
     PERIOD,
@@ -287,3 +288,30 @@ def test_a_load_the_arm_does_not_know_is_taken_out(sag, carrying, left):
         assert stream[:, 0].max() <= q0[0] + 1e-9
     else:
         np.testing.assert_allclose(measured[-1], q0 - left, atol=2e-3)
+
+
+def test_the_load_offset_holds_while_the_motion_is_fast():
+    """A carried move at 0.5 rad/s (above `LOAD_SPEED`): the offset learns nothing on the
+    way (the lag of a fast motion is not a load) and takes the sag out once it has stopped."""
+    q1 = Q_READY + np.eye(7)[0] * 0.5
+    move = PiecewisePolynomial.FirstOrderHold([0.0, 1.0], np.column_stack([Q_READY, q1]))
+    assert 0.5 > LOAD_SPEED
+    builder = DiagramBuilder()
+    command = builder.AddSystem(FrankaPdCommand(Q_READY))
+    arm = builder.AddSystem(_SaggingArm(np.full(7, 0.05)))
+    builder.Connect(command.GetOutputPort("fr3.position"), arm.GetInputPort("fr3.position"))
+    builder.Connect(arm.GetOutputPort("fr3.position_measured"),
+                    command.GetInputPort("fr3.position_measured"))
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    command_context = command.GetMyMutableContextFromRoot(context)
+    command.GetInputPort("trajectory").FixValue(
+        command_context, TimedTrajectory(step=1, trajectory=move, carrying=True))
+    simulator = Simulator(diagram, context)
+    simulator.AdvanceTo(0.95)
+    offset = command_context.get_discrete_state(2).get_value()
+    np.testing.assert_allclose(offset, 0.0, atol=1e-12)  # joint 1 moved fast throughout
+    simulator.AdvanceTo(1.0 + 8 * LOAD_TIME)
+    measured = arm.GetOutputPort("fr3.position_measured").Eval(
+        arm.GetMyContextFromRoot(context))
+    np.testing.assert_allclose(measured, q1, atol=2e-3)
