@@ -226,6 +226,8 @@ class FrankaPdCommand(LeafSystem):
             raise ValueError(f"FrankaPdCommand: load_time must be positive and max_offset "
                              f"at least 0, got {load_time}, {max_offset}")
         self._load_time, self._max_offset = load_time, max_offset
+        self._offset_lower = self._limits.lower + LIMIT_MARGIN
+        self._offset_upper = self._limits.upper - LIMIT_MARGIN
         n = len(self._limits.lower)
         q0 = np.array(Q_READY if q0 is None else q0, dtype=float)
         if q0.shape != (n,):
@@ -273,8 +275,8 @@ class FrankaPdCommand(LeafSystem):
             discrete_state.set_value(self._offset, offset)
         # The offset never takes a target nearer a joint limit than LIMIT_MARGIN (at the
         # limit, the tracker's position clamp would break the acceleration and jerk limits).
-        lo, hi = self._limits.lower + LIMIT_MARGIN, self._limits.upper - LIMIT_MARGIN
-        target = np.clip(desired + offset, np.minimum(desired, lo), np.maximum(desired, hi))
+        target = np.clip(desired + offset, np.minimum(desired, self._offset_lower),
+                         np.maximum(desired, self._offset_upper))
         new = jerk_limited_step(state, target, self._limits, self._gains)
         discrete_state.set_value(self._command, new.ravel())
 

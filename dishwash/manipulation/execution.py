@@ -48,7 +48,6 @@ from dishwash.world.fr3 import HAND_MAX_OPENING
 
 logger = logging.getLogger(__name__)
 
-FIXED = IN_ENVIRONMENT  # objects that never move (part of the reconstructed environment)
 FAILURES = ("pose_estimation", "motion_planning", "grasp", "other")
 TRIM = 0.015  # m: environment mesh faces farther than this from its cloud are not there
 SURVEY_FRAMES = 5  # camera frames fused into the environment model
@@ -432,7 +431,7 @@ class PolicyExecutor(LeafSystem):
                 X_GO: RigidTransform | None = None) -> tuple:
         out = list(p.environment)
         for name, X in poses.items():
-            if name == held or name in FIXED:
+            if name == held or name in IN_ENVIRONMENT:
                 continue
             out.append(MeshBody(name, self._parts[name], X, "world"))
         if held is not None and holds_object(held):
@@ -446,10 +445,10 @@ class PolicyExecutor(LeafSystem):
         needed = {q["object"] for q in self.primitives[p.primitive:]}
         # A fixture seen once stays where it was (the outlet is small and often hidden).
         missing = {o: why for o, why in scene.missing.items()
-                   if o in needed | {"outlet"} and not (o in FIXED and o in p.poses)}
+                   if o in needed | {"outlet"} and not (o in IN_ENVIRONMENT and o in p.poses)}
         if missing:
             return self._fail(context, p, t, "pose_estimation", "; ".join(missing.values()))
-        poses = {**{o: X for o, X in p.poses.items() if o in FIXED},
+        poses = {**{o: X for o, X in p.poses.items() if o in IN_ENVIRONMENT},
                  **{o: e.X_WO for o, e in scene.poses.items()}}
         p = replace(p, poses=poses, previous=dict(scene.poses))
         if not p.environment:
@@ -466,7 +465,7 @@ class PolicyExecutor(LeafSystem):
             # kitchen's surface stays open (they are bodies of their own).
             fixture_points = np.vstack([np.zeros((0, 3))] + [
                 poses[o].multiply(self._meshes[o].vertices.T).T
-                for o in poses if o in FIXTURES and o not in FIXED and o in self._meshes])
+                for o in poses if o in FIXTURES and o not in IN_ENVIRONMENT and o in self._meshes])
             files = build_meshes(cloud, self._work, PLANNING_PARTS, trim=TRIM,
                                  fine_boxes=boxes,
                                  keep_out=(fixture_points, FIXTURE_CLEARANCE))

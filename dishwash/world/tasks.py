@@ -23,6 +23,7 @@ from pydrake.systems.framework import LeafSystem
 from dishwash.world.assembly import dish_pose
 from dishwash.world.dishes import DishSpec, bowl_capacity
 from dishwash.world.kitchens import KitchenSpec
+from dishwash.world.washing import tilt
 from dishwash.world.world_state import WorldState
 
 FINGERS = ("fr3_leftfinger", "fr3_rightfinger")
@@ -96,7 +97,7 @@ def in_rack(state: WorldState, task: TaskSpec) -> bool:
     (rx, ry), (lx, ly) = k.rack_center, k.rack_size
     inside = abs(p[0] - rx) < lx / 2 - 0.01 and abs(p[1] - ry) < ly / 2 - 0.01
     low = k.counter_height <= p[2] <= k.counter_height + 0.06
-    upright = math.acos(max(-1.0, min(1.0, X.rotation().matrix()[2, 2]))) < UPRIGHT_TILT
+    upright = tilt(X.rotation()) < UPRIGHT_TILT
     released = not any(state.touching(task.dish, f) for f in FINGERS)
     return (inside and low and upright and released and state.touching(task.dish, "rack")
             and state.speed[task.dish] < AT_REST_SPEED)
@@ -163,8 +164,7 @@ class TaskMonitor(LeafSystem):
         dish = self._task.dish
         X = last.X_WO[dish]
         return {"xyz": [round(float(v), 3) for v in X.translation()],
-                "tilt_deg": round(float(math.degrees(math.acos(min(1.0, max(
-                    -1.0, X.rotation().matrix()[2, 2]))))), 1),
+                "tilt_deg": round(math.degrees(tilt(X.rotation())), 1),
                 "dirt_left": int(last.dirt_left.get(dish, 0)),
                 "water_l": round(1e3 * float(last.water.get(dish, 0.0)), 3)}
 
