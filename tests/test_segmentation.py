@@ -156,3 +156,30 @@ def test_oracle_needs_ground_truth(tmp_path):
         LabelOracle(tmp_path)
     with pytest.raises(SegmenterError, match="valid: color, label, gsam"):
         make_segmenter("magic")
+
+
+def test_color_finds_the_shaded_side_of_the_cup():
+    """Lit from above, the cup's lower wall is dark yellow (value 30-100); without it the
+    cup's model had no lower wall, and the cup was tracked upside down once it was turned."""
+    from dishwash.recording.synth import demo_scenario
+    from dishwash.world.station import make_sim_station
+
+    from conftest import small
+
+    scenario = demo_scenario(small("lab", cameras=8, width=320, height=240), "wash_cup")
+    station = make_sim_station(scenario=scenario)
+    context = station.CreateDefaultContext()
+    labels = {n: k for k, n in station.labels().items()}
+    seg = ColorSegmenter()
+    found, outside = [], []
+    for cam in station.camera_names:
+        rgb = station.GetOutputPort(f"{cam}.rgb_image").Eval(context).data[:, :, :3]
+        truth = station.GetOutputPort(f"{cam}.label_image").Eval(context).data[:, :, 0] \
+            == labels["cup"]
+        if truth.sum() >= 30:
+            mask = seg.segment(rgb, "a yellow cup")
+            found.append((mask & truth).sum() / truth.sum())
+            outside.append((mask & ~truth).sum() / truth.sum())
+    assert len(found) >= 6
+    assert np.median(found) > 0.8  # 0.73 with the bright range alone
+    assert np.median(outside) < 0.02
