@@ -22,7 +22,7 @@ from dishwash.manipulation.execution import (
 )
 from dishwash.manipulation.grasps import grasps_at
 from dishwash.manipulation.messages import MeshBody, TimedTrajectory
-from dishwash.manipulation.motion import _Models, plan_ik, plan_path
+from dishwash.manipulation.motion import _fill_in, _Models, plan_ik, plan_path
 from dishwash.manipulation.perception import SceneObservation
 from dishwash.manipulation.proposals import KeyPose, propose
 from dishwash.world.fr3 import Q_READY
@@ -193,6 +193,34 @@ def test_ik_reaches_a_grasp_and_reports_an_unreachable_one(box_scene):
     plan = plan_ik(bad, propose(list(poses), "none"), models, rng)
     assert plan.q is None and plan.failure.startswith("motion planning")
     assert plan_path(bad, plan, models, rng).failure == plan.failure
+
+
+def test_a_carried_step_whose_segment_collides_is_split(tmp_path):
+    """Two follow configurations a swing of the first joint apart, each clear of a small
+    block, the straight joint segment between them through it (the tcp swings on an arc,
+    the block sits on it, just outside the tcp poses' chord): the step is split at the tcp
+    pose halfway, and the path is clear. A clear step is left as it is."""
+    models = _Models(RigidTransform())
+    free = models.get((), (), 0.0)
+    a, b = Q_READY + np.eye(7)[0] * 0.3, Q_READY - np.eye(7)[0] * 0.3
+    p = free.X_WG(Q_READY).translation()
+    outward = np.array([p[0], p[1], 0.0]) / np.linalg.norm(p[:2])
+    block = trimesh.creation.box([0.02] * 3)
+    block.apply_translation(p + 0.02 * outward)
+    block.export(tmp_path / "block.obj")
+    model = models.get((MeshBody("block", (str(tmp_path / "block.obj"),)),), (), 0.0)
+    poses = [free.X_WG(a), free.X_WG(b)]
+    assert model.config_free(a) and model.config_free(b)
+    assert not model.path_free(np.array([a, b]))
+    q, air = _fill_in(models, model, poses, [True, True], np.array([a, b]),
+                      np.random.default_rng(0))
+    assert len(q) > 2 and len(air) == len(q)
+    np.testing.assert_array_equal(q[0], a)
+    np.testing.assert_array_equal(q[-1], b)
+    assert model.path_free(q)
+    same, _ = _fill_in(models, free, poses, [True, True], np.array([a, b]),
+                       np.random.default_rng(0))
+    np.testing.assert_array_equal(same, [a, b])
 
 
 def test_a_grasp_is_taken_only_if_the_whole_carry_is_free(box_scene, tmp_path):

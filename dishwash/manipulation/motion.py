@@ -36,6 +36,7 @@ FEASIBILITY_POSES = 6  # key poses of the maintained contact checked while choos
 MAX_TRIES = 60  # (proposal, grasp) pairs tried for one reach
 GRASPS_PER_PROPOSAL = 4  # the best grasps tried with each proposal
 MAX_JUMP = 0.5  # rad between successive IK answers of a carried path before RRT joins them
+FILL_DEPTH = 3  # halvings of a carried step whose joint segment collides (_fill_in)
 PADDING = 0.003  # m kept between the robot and the reconstructed kitchen
 KINEMATIC_RETRIES = 4  # more random seeds for a single pose whose first answer collides
 
@@ -286,14 +287,47 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
         poses = _sliding(poses, poses[0], grasp.push)
         seeds = q_checked if (proposal.variant == checked and q_checked is not None
                               and len(q_checked) == len(poses)) else None
-        q, why = _follow_ik(models, model, poses, request.q_start, rng, seeds,
-                            _free_axis(request, grasp))
+        axis = _free_axis(request, grasp)
+        q, why = _follow_ik(models, model, poses, request.q_start, rng, seeds, axis)
         if q is not None:
-            return IkPlan(request.step, q, grasp, tried=n + 1, air=tuple(air))
+            q, air = _fill_in(models, model, poses, air, q, rng, axis)
+            return IkPlan(request.step, q, grasp, tried=n + 1, air=air)
         reasons.append(why)
     return IkPlan(request.step, failure="motion planning: no proposal carries the object "
                   f"({len(reasons)} tried; first: {reasons[0] if reasons else 'none'})",
                   tried=len(reasons))
+
+
+def _fill_in(models: _Models, model, poses: list, air: list, q: np.ndarray, rng,
+             free_axis=None, depth: int = FILL_DEPTH) -> tuple[np.ndarray, tuple]:
+    """The follow's configurations with the tcp pose halfway between two added wherever the
+    straight joint segment between their answers collides: each answer is clear, the way
+    between them need not be (the path planner's fine check refused the home bowl's carry
+    there). The halfway pose is solved from the step's start, and each half is split again,
+    `depth` times at most; a step still colliding then is left for the fine check to refuse.
+    Steps that are clear are not touched. Returns (q, air)."""
+    out_q, out_air = [np.asarray(q[0])], [air[0]]
+    for k in range(1, len(q)):
+        steps = _split(models, model, poses[k - 1], poses[k], np.asarray(q[k - 1]),
+                       np.asarray(q[k]), air[k - 1] and air[k], rng, free_axis, depth)
+        out_q += [c for c, _ in steps[:-1]] + [np.asarray(q[k])]
+        out_air += [a for _, a in steps[:-1]] + [air[k]]
+    return np.asarray(out_q), tuple(out_air)
+
+
+def _split(models: _Models, model, X_a, X_b, q_a, q_b, air: bool, rng, free_axis,
+           depth: int) -> list[tuple[np.ndarray, bool]]:
+    """[(q, in the air)] from q_a (excluded) to q_b (included), split as `_fill_in` says."""
+    if depth == 0 or model.path_free(np.array([q_a, q_b])):
+        return [(q_b, air)]
+    X_m = interpolate(X_a, X_b, 0.5)
+    r = _solve_path(models, model, [X_m], q_a, rng, starts=1, min_distance=0.0,
+                    free_axis=free_axis)
+    if not r.success or np.max(np.abs(r.q[0] - q_a)) > np.max(np.abs(q_b - q_a)):
+        return [(q_b, air)]  # no answer between the two on this branch
+    q_m = np.asarray(r.q[0])
+    return (_split(models, model, X_a, X_m, q_a, q_m, air, rng, free_axis, depth - 1)
+            + _split(models, model, X_m, X_b, q_m, q_b, air, rng, free_axis, depth - 1))
 
 
 class IkSolver(LeafSystem):
