@@ -18,17 +18,34 @@ from pydrake.common.eigen_geometry import AngleAxis, Quaternion
 from pydrake.math import RigidTransform, RotationMatrix
 
 from dishwash.world.demo_scene import CONTACT_DISTANCE
+from dishwash.world.dishes import DIRT_BAND, inner_wall
 from dishwash.world.hand import FINGERS, OPEN, POINT, Grip, pinch
 from dishwash.world.kitchens import lever_push_point
 from dishwash.world.washing import WASH_TIME
 
 TASKS = {"wash_bowl": "bowl", "wash_cup": "cup", "wash_fork": "fork"}
 TIP = "index_tip"
+RINSE_DROP = 0.17  # m from the outlet down to the point of the dish under the stream
+SWEEP_SPEED = 0.025  # m/s along the inner wall: a dirt spot is in the splash for about 2 s
+SWEEP_TURNS = 1.1  # the sweep goes on a little past where it began
+RAMP = 0.1  # fraction of a sweep spent speeding up, and slowing down at the end
 
 
 def min_jerk(s: float) -> float:
     s = min(max(s, 0.0), 1.0)
     return s * s * s * (10 - 15 * s + 6 * s * s)
+
+
+def steady(s: float, ramp: float = RAMP) -> float:
+    """Progress at fraction s of a motion at a steady pace, sped up over the first `ramp`
+    and slowed down over the last (constant acceleration): 0 at 0, 1 at 1."""
+    s = min(max(s, 0.0), 1.0)
+    v = 1.0 / (1.0 - ramp)  # the steady pace
+    if s < ramp:
+        return v * s * s / (2 * ramp)
+    if s > 1 - ramp:
+        return 1.0 - v * (1 - s) ** 2 / (2 * ramp)
+    return v * (s - ramp / 2)
 
 
 def interpolate(a: RigidTransform, b: RigidTransform, s: float) -> RigidTransform:
@@ -134,6 +151,19 @@ class ScriptWriter:
         """Moves the held dish to X_WO_target (the hand follows)."""
         X_HO = self.held[1]
         self.move_hand(name, X_WO_target.multiply(X_HO.inverse()), self.state.grip, duration)
+
+    def sweep_dish(self, name: str, X_WO_at: Callable[[float], RigidTransform],
+                   duration: float) -> None:
+        """Moves the held dish along the path X_WO_at(u), u from 0 to 1, at a steady pace
+        (`steady`); the hand follows. The dish should be at X_WO_at(0) already."""
+        s0, held = self.state, self.held
+        X_OH = held[1].inverse()
+
+        def at(s):
+            return self._with_held(X_WO_at(steady(s)).multiply(X_OH), s0, held)
+
+        self._add(name, duration, at)
+        self.state = at(1.0)
 
     def rotate_about(self, name: str, point, axis, angle: float, duration: float) -> None:
         """Turns the hand (and what it holds) about a world axis through `point`."""
@@ -256,12 +286,31 @@ def facing_up(X_WO: RigidTransform, n_O, min_up: float = 0.5) -> RigidTransform:
     return RigidTransform(R.multiply(X_WO.rotation()), X_WO.translation())
 
 
-def dish_under_stream(scene, X_WO: RigidTransform, point_O, drop: float) -> RigidTransform:
+def dish_under_stream(kitchen, X_WO: RigidTransform, point_O, drop: float) -> RigidTransform:
     """X_WO translated so that its point `point_O` lies on the stream, `drop` below the
     outlet."""
-    out = scene.kitchen.outlet_position
+    out = kitchen.outlet_position
     p = X_WO.rotation().multiply(np.asarray(point_O))
     return RigidTransform(X_WO.rotation(), [out[0] - p[0], out[1] - p[1], out[2] - drop - p[2]])
+
+
+def rinse_sweep(kitchen, spec, X_WO: RigidTransform,
+                phi0: float = 0.0) -> tuple[Callable[[float], RigidTransform], float]:
+    """A rinse that washes a bowl's or cup's inner wall wherever its dirt is: the dish at
+    X_WO's yaw, moved so that the stream runs once round the wall (`SWEEP_TURNS` turns from
+    angle `phi0` about the dish's axis), on the middle of the band dirt lies in, the wall
+    there turned to face up (`facing_up`). Returns the dish's pose at progress u in [0, 1]
+    and the duration that keeps the stream moving along the wall at `SWEEP_SPEED` (the
+    stream's splash washes about a band's width; a spot passes through it in about 2 s)."""
+    s_mid = sum(DIRT_BAND) / 2
+
+    def at(u: float) -> RigidTransform:
+        p, n = inner_wall(spec, phi0 + 2 * math.pi * SWEEP_TURNS * u, s_mid)
+        return dish_under_stream(kitchen, facing_up(X_WO, n), p, RINSE_DROP)
+
+    p, _ = inner_wall(spec, 0.0, s_mid)
+    length = 2 * math.pi * math.hypot(p[0], p[1]) * SWEEP_TURNS
+    return at, length / SWEEP_SPEED / (1 - RAMP)
 
 
 def wash_and_put_away(w: ScriptWriter, dish: str, spec, X_WO0: RigidTransform,
@@ -286,12 +335,16 @@ def wash_and_put_away(w: ScriptWriter, dish: str, spec, X_WO0: RigidTransform,
     w.held = (dish, w.state.X_WH.inverse().multiply(X_WO0))
     lifted = RigidTransform(X_WO0.rotation(), X_WO0.translation() + [0, 0, 0.12])
     w.move_dish(f"lift the {dish}", lifted, 0.8)
-    # Rinse: bring each dirt spot under the stream in turn.
-    order = np.argsort(np.arctan2(dirt_O[:, 1], dirt_O[:, 0])) if len(dirt_O) else []
-    for n, i in enumerate(order):
-        X = dish_under_stream(scene, facing_up(X_WO0, normals_O[i]), dirt_O[i], 0.17)
-        w.move_dish(f"rinse spot {n}", X, 1.2 if n == 0 else 0.5)
-        w.hold(f"rinse spot {n} under the water", WASH_TIME * 1.25)
+    if spec.kind == "fork":  # Rinse: the tines are small; each dirt spot under the stream.
+        order = np.argsort(np.arctan2(dirt_O[:, 1], dirt_O[:, 0])) if len(dirt_O) else []
+        for n, i in enumerate(order):
+            X = dish_under_stream(k, facing_up(X_WO0, normals_O[i]), dirt_O[i], RINSE_DROP)
+            w.move_dish(f"rinse spot {n}", X, 1.2 if n == 0 else 0.5)
+            w.hold(f"rinse spot {n} under the water", WASH_TIME * 1.25)
+    else:  # Rinse the whole inside, not only this dish's spots: the same sweep washes any.
+        sweep, seconds = rinse_sweep(k, spec, X_WO0)
+        w.move_dish(f"the {dish} under the water", sweep(0.0), 1.2)
+        w.sweep_dish(f"rinse the {dish} round", sweep, seconds)
     # Away from the stream, then flip the wrist to pour the water out.
     here = w.state.dishes[dish]
     out_of_stream = RigidTransform(here.rotation(), here.translation() + [-0.12, 0, 0.05])

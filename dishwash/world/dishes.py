@@ -19,6 +19,7 @@ from dishwash.world.sdf import box, fmt, mesh_visual
 KETCHUP_RGBA = (0.75, 0.05, 0.03, 1.0)
 MUSTARD_RGBA = (0.95, 0.75, 0.05, 1.0)
 DIRT_RGBA = {"ketchup": KETCHUP_RGBA, "mustard": MUSTARD_RGBA}
+DIRT_BAND = (0.15, 0.7)  # dirt on a bowl's or cup's inner wall: this fraction of the way up
 
 
 @dataclass(frozen=True)
@@ -148,19 +149,26 @@ def dirt_points(spec: DishSpec, seed: int) -> tuple[np.ndarray, np.ndarray]:
             points.append((cx + rng.uniform(-0.4, 0.4) * lx, cy, cz + lz / 2 + 0.0005))
             normals.append((0.0, 0.0, 1.0))
         return np.array(points), np.array(normals)
+    for _ in range(spec.dirt_count):
+        phi = rng.uniform(0, 2 * math.pi)
+        point, normal = inner_wall(spec, phi, rng.uniform(*DIRT_BAND))
+        points.append(point)
+        normals.append(normal)
+    return np.array(points), np.array(normals)
+
+
+def inner_wall(spec: DishSpec, phi: float, s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The point of a bowl's or cup's inner wall at angle `phi` about its axis and fraction
+    `s` of the way up, just above the surface, and the wall's normal there (inward and up,
+    the side food is on). In O."""
     r_top, h, t = spec.radius, spec.height, spec.wall
     r_base = r_top * (spec.base_ratio if spec.kind == "bowl" else 0.95)
     slope = math.atan2(r_top - r_base, h)
-    for _ in range(spec.dirt_count):
-        phi = rng.uniform(0, 2 * math.pi)
-        s = rng.uniform(0.15, 0.7)  # fraction of the way up the inner wall
-        z = t + s * (h - t)
-        r = (r_base - t) + s * (r_top - r_base) - 0.0005
-        points.append((r * math.cos(phi), r * math.sin(phi), z))
-        # The inner wall's normal points inward and up.
-        normals.append((-math.cos(phi) * math.cos(slope), -math.sin(phi) * math.cos(slope),
-                        math.sin(slope)))
-    return np.array(points), np.array(normals)
+    z = t + s * (h - t)
+    r = (r_base - t) + s * (r_top - r_base) - 0.0005
+    return (np.array([r * math.cos(phi), r * math.sin(phi), z]),
+            np.array([-math.cos(phi) * math.cos(slope), -math.sin(phi) * math.cos(slope),
+                      math.sin(slope)]))
 
 
 def bowl_capacity(spec: DishSpec) -> float:
