@@ -59,3 +59,34 @@ def test_waypoints_inside_the_window_only():
     out = waypoints(times, poses, 0.5, 1.5)
     assert out[0][0] == 0.5 and out[-1][0] == 1.5
     assert waypoints(times, poses, 5.0, 6.0) == []
+
+
+def _worst_miss(times, poses, out, since: float = 0.0) -> float:
+    """How far the key poses' interpolation passes from the trajectory from time `since`,
+    at its worst (m)."""
+    from dishwash.recording.script import interpolate
+    t_key = [t for t, _ in out]
+    worst = 0.0
+    for t, X in zip(times, poses, strict=True):
+        if t < since:
+            continue
+        j = min(int(np.searchsorted(t_key, t, side="right")) - 1, len(out) - 2)
+        (t0, A), (t1, B) = out[j], out[j + 1]
+        worst = max(worst, pose_error(interpolate(A, B, (t - t0) / (t1 - t0)), X))
+    return worst
+
+
+def test_in_the_water_the_key_poses_follow_closer():
+    """A rinse: the dish's centre runs round a 5 cm circle under the stream in 10 s. Kept to
+    2 cm it becomes a square whose sides pass 2 cm inside the circle (the stream would miss
+    the wall there); while in the water, to 5 mm."""
+    times = np.arange(0, 10.01, 1 / 15)
+    poses = [RigidTransform([0.05 * np.cos(0.2 * np.pi * t), 0.05 * np.sin(0.2 * np.pi * t),
+                             1.0]) for t in times]
+    coarse = waypoints(times, poses, 0.0, 10.0)
+    fine = waypoints(times, poses, 0.0, 10.0, in_water=[(2.0, 10.0)])
+    assert _worst_miss(times, poses, coarse, since=2.0) > 0.01
+    assert _worst_miss(times, poses, fine, since=2.0) < 0.006
+    assert len(fine) > len(coarse)
+    # before the water, the coarse tolerance still
+    assert sum(t < 2.0 for t, _ in fine) == sum(t < 2.0 for t, _ in coarse)

@@ -218,10 +218,24 @@ def parameters(p: Primitive, traj: _Trajectory, references: dict[str, RigidTrans
                            "contact_set": _contact_set(contacts, p.object, e["time"])})
         out["events"] = events
         out["waypoints"] = [{"time": round(t, 4), "X_WO": _matrix(X)} for t, X in waypoints(
-            traj.times, traj.poses, p.start, p.end, symmetric=symmetric)]
+            traj.times, traj.poses, p.start, p.end, symmetric=symmetric,
+            in_water=_spans(p.events, "water", p.end))]
     if p.type == "break_contact":
         out["final_pose_W"] = _matrix(X_start)
     return out
+
+
+def _spans(events: list[dict], other: str, end: float) -> list[tuple[float, float]]:
+    """(from, to) of each stretch the object touched `other`, by the contact events (a
+    contact still on at the end lasts to `end`)."""
+    spans, since = [], None
+    for e in sorted((e for e in events if e["with"] == other), key=lambda e: e["time"]):
+        if e["contact"] and since is None:
+            since = e["time"]
+        elif not e["contact"] and since is not None:
+            spans.append((since, e["time"]))
+            since = None
+    return spans + ([(since, end)] if since is not None else [])
 
 
 TRACK_FILE = "track.json"  # beside policy.json: what was estimated at every frame

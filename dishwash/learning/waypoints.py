@@ -16,6 +16,8 @@ from pydrake.math import RigidTransform
 from dishwash.recording.script import interpolate
 
 POSITION_TOLERANCE = 0.02  # m
+WATER_TOLERANCE = 0.005  # m, while the object is in the stream: where it meets the water
+# decides what is washed, at the scale of the stream's splash (a rinse sweeps round a wall)
 LEVER_ARM = 0.10  # m: an angle error of 0.1 rad counts as 1 cm
 SMOOTHING = 2  # frames each side in the moving average of positions
 
@@ -42,13 +44,15 @@ def _smoothed(poses: list[RigidTransform]) -> list[RigidTransform]:
     return out
 
 
-def key_poses(times, poses: list[RigidTransform], tolerance: float = POSITION_TOLERANCE,
+def key_poses(times, poses: list[RigidTransform], tolerance=POSITION_TOLERANCE,
               symmetric: bool = False) -> list[int]:
-    """Indices of the key poses (always the first and the last)."""
+    """Indices of the key poses (always the first and the last). `tolerance`: one for all
+    poses, or one per pose (the pose between two key poses must lie within its own)."""
     n = len(poses)
     if n <= 2:
         return list(range(n))
     t = np.asarray(times, float)
+    tol = np.broadcast_to(np.asarray(tolerance, float), (n,))
     keep = {0, n - 1}
     stack = [(0, n - 1)]
     while stack:
@@ -56,25 +60,29 @@ def key_poses(times, poses: list[RigidTransform], tolerance: float = POSITION_TO
         if j - i < 2:
             continue
         span = max(t[j] - t[i], 1e-9)
-        errors = [pose_error(interpolate(poses[i], poses[j], (t[k] - t[i]) / span), poses[k],
-                                 symmetric)
+        excess = [pose_error(interpolate(poses[i], poses[j], (t[k] - t[i]) / span), poses[k],
+                             symmetric) - tol[k]
                   for k in range(i + 1, j)]
-        k = int(np.argmax(errors)) + i + 1
-        if errors[k - i - 1] > tolerance:
+        k = int(np.argmax(excess)) + i + 1
+        if excess[k - i - 1] > 0:
             keep.add(k)
             stack += [(i, k), (k, j)]
     return sorted(keep)
 
 
 def waypoints(times, poses: list[RigidTransform], start: float, end: float,
-              tolerance: float = POSITION_TOLERANCE,
-              symmetric: bool = False) -> list[tuple[float, RigidTransform]]:
-    """The timed key poses of the tracked trajectory between `start` and `end`."""
+              tolerance: float = POSITION_TOLERANCE, symmetric: bool = False,
+              in_water: tuple = ()) -> list[tuple[float, RigidTransform]]:
+    """The timed key poses of the tracked trajectory between `start` and `end`; within the
+    spans `in_water` ((from, to) times) to `WATER_TOLERANCE`."""
     t = np.asarray(times, float)
     inside = np.flatnonzero((t >= start - 1e-9) & (t <= end + 1e-9))
     if len(inside) == 0:
         return []
     sel = [poses[i] for i in inside]
     smooth = _smoothed(sel)
-    return [(float(t[inside[k]]), smooth[k]) for k in key_poses(t[inside], smooth, tolerance,
+    tol = np.full(len(inside), float(tolerance))
+    for a, b in in_water:
+        tol[(t[inside] >= a) & (t[inside] <= b)] = min(tolerance, WATER_TOLERANCE)
+    return [(float(t[inside[k]]), smooth[k]) for k in key_poses(t[inside], smooth, tol,
                                                                    symmetric)]
