@@ -261,6 +261,41 @@ def test_a_grasp_is_taken_only_if_the_whole_carry_is_free(box_scene, tmp_path):
             assert plan.failure is not None and "carrying: in collision" in plan.failure
 
 
+def test_a_carry_that_takes_the_held_object_through_the_kitchen_is_refused(box_scene,
+                                                                             tmp_path):
+    """Lifted and carried sideways over a block that only the cube's underside meets (the
+    arm and the fingers pass above it): the follow's IK succeeds, and the plan is still
+    refused, in the IK, after every proposal was tried (the path planner used to refuse it
+    later, without trying the others). Without the block it is taken."""
+    root, cube, X_WO = box_scene
+    block = trimesh.creation.box([0.04, 0.04, 0.02])
+    block.apply_translation(X_WO.translation() + [0.0, 0.125, 0.15])
+    block.export(tmp_path / "block.obj")
+    models = _Models(RigidTransform())
+    grasp = grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[0]
+    up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
+    beyond = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.25, 0.15])
+    poses = (KeyPose(0.0, up), KeyPose(1.0, beyond))
+    held = MeshBody("cube", (str(root / "cube.obj"),), grasp.X_OG.inverse(), "hand")
+    rng = np.random.default_rng(0)
+    start = plan_ik(PlanRequest(step=1, kind="reach", q_start=Q_READY, bodies=(),
+                                poses=(KeyPose(0.0, up),), grasps=(grasp,), label="at"),
+                    propose([KeyPose(0.0, up)], "none", tilt=False), models, rng)
+    assert start.failure is None
+    proposals = propose(list(poses), "none", tilt=False)
+    for obstacles, free in (((), True),
+                            ((MeshBody("block", (str(tmp_path / "block.obj"),)),), False)):
+        follow = PlanRequest(step=2, kind="follow", q_start=start.q[-1],
+                             bodies=(*obstacles, held), poses=poses, grasps=(grasp,),
+                             label="carry")
+        plan = plan_ik(follow, proposals, models, np.random.default_rng(1))
+        if free:
+            assert plan.failure is None
+        else:
+            assert plan.failure is not None and "held object collides" in plan.failure
+            assert plan.tried == len(proposals)
+
+
 def _tiny_policy(tmp_path) -> tuple[dict, object]:
     mesh = trimesh.creation.box([0.05, 0.05, 0.05])
     for name in ("bowl", "outlet"):

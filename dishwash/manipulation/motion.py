@@ -291,7 +291,12 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
         q, why = _follow_ik(models, model, poses, request.q_start, rng, seeds, axis)
         if q is not None:
             q, air = _fill_in(models, model, poses, air, q, rng, axis)
-            return IkPlan(request.step, q, grasp, tried=n + 1, air=air)
+            plan = IkPlan(request.step, q, grasp, tried=n + 1, air=air)
+            if _carried_free(request, plan, models):
+                return plan
+            # the object itself meets the kitchen on this proposal (cup seed 1: lowered
+            # under the stream, it crossed the sink's rim 1 mm off); the next may not
+            why = "the held object collides while it is carried"
         reasons.append(why)
     return IkPlan(request.step, failure="motion planning: no proposal carries the object "
                   f"({len(reasons)} tried; first: {reasons[0] if reasons else 'none'})",
