@@ -25,7 +25,12 @@ from dishwash.world.washing import WASH_TIME
 
 TASKS = {"wash_bowl": "bowl", "wash_cup": "cup", "wash_fork": "fork"}
 TIP = "index_tip"
-RINSE_DROP = 0.17  # m from the outlet down to the point of the dish under the stream
+RINSE_DROP = 0.17  # m from the outlet down to a fork's dirt spot under the stream
+# A sweep is lower and tips the wall up less: 17 cm under the outlet, tipped up to 0.5, the
+# FR3's hand holding a cup met the spout at 29 of 61 poses of the sweep (offline IK in the
+# lab scene of seed 1), at 22 cm and 0.25 at none; the stream still washes every spot.
+SWEEP_DROP = 0.22  # m from the outlet down to the wall's point under the stream
+SWEEP_MIN_UP = 0.25  # the wall under the stream is tipped up to face up at least this much
 SWEEP_SPEED = 0.025  # m/s along the inner wall: a dirt spot is in the splash for about 2 s
 SWEEP_TURNS = 1.1  # the sweep goes on a little past where it began
 RAMP = 0.1  # fraction of a sweep spent speeding up, and slowing down at the end
@@ -294,8 +299,9 @@ def dish_under_stream(kitchen, X_WO: RigidTransform, point_O, drop: float) -> Ri
     return RigidTransform(X_WO.rotation(), [out[0] - p[0], out[1] - p[1], out[2] - drop - p[2]])
 
 
-def rinse_sweep(kitchen, spec, X_WO: RigidTransform,
-                phi0: float = 0.0) -> tuple[Callable[[float], RigidTransform], float]:
+def rinse_sweep(kitchen, spec, X_WO: RigidTransform, phi0: float = 0.0,
+                min_up: float = SWEEP_MIN_UP,
+                drop: float = SWEEP_DROP) -> tuple[Callable[[float], RigidTransform], float]:
     """A rinse that washes a bowl's or cup's inner wall wherever its dirt is: the dish at
     X_WO's yaw, moved so that the stream runs once round the wall (`SWEEP_TURNS` turns from
     angle `phi0` about the dish's axis), on the middle of the band dirt lies in, the wall
@@ -306,7 +312,7 @@ def rinse_sweep(kitchen, spec, X_WO: RigidTransform,
 
     def at(u: float) -> RigidTransform:
         p, n = inner_wall(spec, phi0 + 2 * math.pi * SWEEP_TURNS * u, s_mid)
-        return dish_under_stream(kitchen, facing_up(X_WO, n), p, RINSE_DROP)
+        return dish_under_stream(kitchen, facing_up(X_WO, n, min_up), p, drop)
 
     p, _ = inner_wall(spec, 0.0, s_mid)
     length = 2 * math.pi * math.hypot(p[0], p[1]) * SWEEP_TURNS
