@@ -119,6 +119,21 @@ def test_the_bowl_is_washed_poured_and_placed(bowl_demo):
     assert X.rotation().matrix()[2, 2] > 0.99  # upright
 
 
+def test_in_the_air_the_bowl_touches_only_the_hand_and_the_water(bowl_demo):
+    """From the lift to the rack, nothing but the hand and the stream touches the bowl (the
+    pour after the rinse sweep once swung it into the sink's edge: the policy learned that
+    contact, and the robot could not carry it)."""
+    frames = _gt(bowl_demo, "frames.json")
+    maintain = next(p for p in _gt(bowl_demo, "primitives.json")
+                    if p["type"] == "maintain_contact" and p["object"] == "bowl")
+    lifted = maintain["start"] + 1.0
+    racked = min(f["t"] for f in frames if f["t"] > lifted and _touching(f, "bowl", "rack"))
+    for f in frames:
+        if lifted < f["t"] < racked:
+            others = {x for pair in f["contacts"] if "bowl" in pair for x in pair} - {"bowl"}
+            assert others <= {"hand", "water"}, (f["t"], others)
+
+
 def test_held_bowl_moves_with_the_hand(bowl_demo):
     frames = _gt(bowl_demo, "frames.json")
     held = [f for f in frames if _touching(f, "bowl", "hand")]

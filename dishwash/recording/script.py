@@ -351,9 +351,11 @@ def wash_and_put_away(w: ScriptWriter, dish: str, spec, X_WO0: RigidTransform,
         sweep, seconds = rinse_sweep(k, spec, X_WO0)
         w.move_dish(f"the {dish} under the water", sweep(0.0), 1.2)
         w.sweep_dish(f"rinse the {dish} round", sweep, seconds)
-    # Away from the stream, then flip the wrist to pour the water out.
+    # Away from the stream and up to where a fork's rinse ended (5 cm above its spots; from
+    # the sweep's depth the flipped bowl met the sink's edge), then flip the wrist to pour.
     here = w.state.dishes[dish]
-    out_of_stream = RigidTransform(here.rotation(), here.translation() + [-0.12, 0, 0.05])
+    rise = 0.05 + (0.0 if spec.kind == "fork" else SWEEP_DROP - RINSE_DROP)
+    out_of_stream = RigidTransform(here.rotation(), here.translation() + [-0.12, 0, rise])
     w.move_dish(f"take the {dish} out of the water", out_of_stream, 0.7)
     grip_point = w.state.X_WH.multiply(kin.X_HP(w.state.grip)).translation()
     axis = pour_axis(w.state.dishes[dish], grip_point)
