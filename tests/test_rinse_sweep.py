@@ -26,7 +26,7 @@ def test_the_sweep_washes_the_dirt_of_any_seed(key):
     stream for longer than it takes to wash off, with time to spare for a robot that
     replays the sweep a centimetre off."""
     spec, kitchen = DISHES[key], KITCHENS["lab"]
-    points, normals = zip(*(dirt_points(spec, seed) for seed in range(30)))
+    points, normals = zip(*(dirt_points(spec, seed) for seed in range(30)), strict=True)
     dish = _Dish(key, spec, 0, np.vstack(points), np.vstack(normals), bowl_capacity(spec))
     at, seconds = rinse_sweep(kitchen, spec, RigidTransform([0.2, -0.4, 0.9]))
     for offset, least in (([0, 0, 0], 1.5 * WASH_TIME), ([0.01, 0.01, 0], WASH_TIME)):
