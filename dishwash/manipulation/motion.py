@@ -292,7 +292,7 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
         if q is not None:
             q, air = _fill_in(models, model, poses, air, q, rng, axis)
             plan = IkPlan(request.step, q, grasp, tried=n + 1, air=air)
-            if _carried_free(request, plan, models):
+            if _carried_free(request, plan, models, over_jumps=False):
                 return plan
             # the object itself meets the kitchen on this proposal (cup seed 1: lowered
             # under the stream, it crossed the sink's rim 1 mm off); the next may not
@@ -456,13 +456,18 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
     return replace(plan, q=np.asarray(q), air=tuple(air))
 
 
-def _carried_free(request, plan: IkPlan, models: _Models) -> bool:
+def _carried_free(request, plan: IkPlan, models: _Models, over_jumps: bool = True) -> bool:
     """The held object clears the kitchen wherever it is in the air (at the start and the
-    end it stands on something, as meant)."""
+    end it stands on something, as meant). With `over_jumps` False the steps over MAX_JUMP
+    are not checked: before `_join_jumps` replaces them by RRT-Connect paths planned with
+    the object in the hand, their straight segments are not the way the arm goes."""
     held = models.get(request.bodies, request.touching, plan.grasp.width)
-    air = [k for k, up in enumerate(plan.air) if up]
-    runs = np.split(np.asarray(air), np.flatnonzero(np.diff(air) > 1) + 1) if air else []
-    return all(held.path_free(np.asarray(plan.q)[run]) for run in runs if len(run))
+    q = np.asarray(plan.q)
+    cut = [k for k in range(1, len(q)) if not plan.air[k] or not plan.air[k - 1]
+           or (not over_jumps and np.max(np.abs(q[k] - q[k - 1])) > MAX_JUMP)]
+    runs = np.split(np.arange(len(q)), cut)
+    return all(held.path_free(q[run]) for run in runs
+               if len(run) and plan.air[run[0]])
 
 
 class RrtConnectPlanner(LeafSystem):
