@@ -22,7 +22,14 @@ from dishwash.manipulation.execution import (
 )
 from dishwash.manipulation.grasps import grasps_at
 from dishwash.manipulation.messages import MeshBody, TimedTrajectory
-from dishwash.manipulation.motion import _fill_in, _Models, plan_ik, plan_path
+from dishwash.manipulation.motion import (
+    IkPlan,
+    _carried_free,
+    _fill_in,
+    _Models,
+    plan_ik,
+    plan_path,
+)
 from dishwash.manipulation.perception import SceneObservation
 from dishwash.manipulation.proposals import KeyPose, propose
 from dishwash.world.fr3 import Q_READY
@@ -221,6 +228,28 @@ def test_a_carried_step_whose_segment_collides_is_split(tmp_path):
     same, _ = _fill_in(models, free, poses, [True, True], np.array([a, b]),
                        np.random.default_rng(0))
     np.testing.assert_array_equal(same, [a, b])
+
+
+def test_the_held_object_is_not_checked_over_a_jump_rrt_will_join(box_scene, tmp_path):
+    """A swing of the first joint by 1.2 rad (a jump: `_join_jumps` plans it again by
+    RRT-Connect with the object in the hand) whose straight segment takes the held cube
+    through a block: the follow's check skips it, the path planner's does not."""
+    root, cube, X_WO = box_scene
+    models = _Models(RigidTransform())
+    free = models.get((), (), 0.0)
+    a, b = Q_READY + np.eye(7)[0] * 0.6, Q_READY - np.eye(7)[0] * 0.6
+    block = trimesh.creation.box([0.04] * 3)  # where the cube is, halfway
+    block.apply_translation(free.X_WG(Q_READY).multiply([0.0, 0.0, 0.105]))
+    block.export(tmp_path / "block.obj")
+    held = MeshBody("cube", (str(root / "cube.obj"),), RigidTransform([0.0, 0.0, 0.08]), "hand")
+    request = PlanRequest(step=2, kind="follow", q_start=a, label="carry", bodies=(
+        MeshBody("block", (str(tmp_path / "block.obj"),)), held))
+    grasp = grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[0]
+    plan = IkPlan(2, np.array([a, b]), grasp, air=(True, True))
+    model = models.get(request.bodies, (), grasp.width)
+    assert model.config_free(a) and model.config_free(b) and not model.config_free(Q_READY)
+    assert not _carried_free(request, plan, models)
+    assert _carried_free(request, plan, models, over_jumps=False)
 
 
 def test_a_grasp_is_taken_only_if_the_whole_carry_is_free(box_scene, tmp_path):
