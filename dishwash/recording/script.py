@@ -18,7 +18,7 @@ from pydrake.common.eigen_geometry import AngleAxis, Quaternion
 from pydrake.math import RigidTransform, RotationMatrix
 
 from dishwash.world.demo_scene import CONTACT_DISTANCE
-from dishwash.world.dishes import DIRT_BAND, inner_wall
+from dishwash.world.dishes import DIRT_BAND, base_radius, inner_wall
 from dishwash.world.hand import FINGERS, OPEN, POINT, Grip, pinch
 from dishwash.world.kitchens import lever_push_point
 from dishwash.world.washing import WASH_TIME
@@ -412,7 +412,7 @@ def grasp_frame(spec, X_WO: RigidTransform, toward_xy) -> tuple[RigidTransform, 
         u = np.array([*u / np.linalg.norm(u), 0.0])
         # A horizontal pinch 2.2 cm under the rim, across the flared wall (the curled
         # fingers clear the rim).
-        r_base = spec.radius * spec.base_ratio
+        r_base = base_radius(spec)
         slope = math.atan2(spec.radius - r_base, spec.height)
         depth = 0.022
         r = spec.radius - spec.wall / 2 - depth * math.tan(slope)

@@ -74,7 +74,7 @@ def profile_mesh(spec: DishSpec) -> trimesh.Trimesh:
             for c, size in fork_boxes(spec)
         ])
     r_top, h, t = spec.radius, spec.height, spec.wall
-    r_base = r_top * (spec.base_ratio if spec.kind == "bowl" else 0.95)
+    r_base = base_radius(spec)
     profile = [(0, 0), (r_base, 0), (r_top, h), (r_top - t, h), (r_base - t, t), (0, t)]
     mesh = trimesh.creation.revolve(np.array(profile, float), sections=48)
     if spec.kind == "cup":
@@ -114,7 +114,7 @@ def _collision_boxes(spec: DishSpec):
     if spec.kind == "fork":
         return [(c, (0, 0, 0), s) for c, s in fork_boxes(spec)]
     r_top, h = spec.radius, spec.height
-    r_base = r_top * (spec.base_ratio if spec.kind == "bowl" else 0.95)
+    r_base = base_radius(spec)
     t = max(spec.wall, 0.006)
     n = 18
     slope = math.atan2(r_top - r_base, h)
@@ -157,12 +157,17 @@ def dirt_points(spec: DishSpec, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array(points), np.array(normals)
 
 
+def base_radius(spec: DishSpec) -> float:
+    """The outer radius of a bowl's or cup's base (a cup's wall is nearly upright)."""
+    return spec.radius * (spec.base_ratio if spec.kind == "bowl" else 0.95)
+
+
 def inner_wall(spec: DishSpec, phi: float, s: float) -> tuple[np.ndarray, np.ndarray]:
     """The point of a bowl's or cup's inner wall at angle `phi` about its axis and fraction
     `s` of the way up, just above the surface, and the wall's normal there (inward and up,
     the side food is on). In O."""
     r_top, h, t = spec.radius, spec.height, spec.wall
-    r_base = r_top * (spec.base_ratio if spec.kind == "bowl" else 0.95)
+    r_base = base_radius(spec)
     slope = math.atan2(r_top - r_base, h)
     z = t + s * (h - t)
     r = (r_base - t) + s * (r_top - r_base) - 0.0005
@@ -175,7 +180,7 @@ def bowl_capacity(spec: DishSpec) -> float:
     """Volume of water (m^3) an upright bowl or cup holds when full to 80 % of its height."""
     if spec.kind == "fork":
         return 0.0
-    r_base = spec.radius * (spec.base_ratio if spec.kind == "bowl" else 0.95) - spec.wall
+    r_base = base_radius(spec) - spec.wall
     r_top = spec.radius - spec.wall
     h = 0.8 * (spec.height - spec.wall)
     r_fill = r_base + 0.8 * (r_top - r_base)
