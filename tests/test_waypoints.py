@@ -34,17 +34,26 @@ def test_a_line_a_hold_and_a_turn_keep_their_corners_only():
     assert len(keep) < 10
 
 
+def _worst_miss(times, poses, out, since: float = 0.0) -> float:
+    """How far the key poses' interpolation passes from the trajectory from time `since`,
+    at its worst (m)."""
+    from dishwash.recording.script import interpolate
+    t_key = [t for t, _ in out]
+    worst = 0.0
+    for t, X in zip(times, poses, strict=True):
+        if t < since:
+            continue
+        j = min(int(np.searchsorted(t_key, t, side="right")) - 1, len(out) - 2)
+        (t0, A), (t1, B) = out[j], out[j + 1]
+        worst = max(worst, pose_error(interpolate(A, B, (t - t0) / (t1 - t0)), X))
+    return worst
+
+
 def test_interpolating_the_key_poses_stays_within_the_tolerance():
     times, poses = _line_then_turn()
     out = waypoints(times, poses, 0.0, 3.0, tolerance=0.02)
-    from dishwash.recording.script import interpolate
-    t_key = [t for t, _ in out]
-    for t, X in zip(times, poses, strict=True):
-        j = min(int(np.searchsorted(t_key, t, side="right")) - 1, len(out) - 2)
-        (t0, A), (t1, B) = out[j], out[j + 1]
-        s = (t - t0) / (t1 - t0)
-        # the tolerance, plus what the positions' 5-frame average rounds off a sharp corner
-        assert pose_error(interpolate(A, B, s), X) < 0.02 + 0.015
+    # the tolerance, plus what the positions' 5-frame average rounds off a sharp corner
+    assert _worst_miss(times, poses, out) < 0.02 + 0.015
 
 
 def test_symmetric_objects_ignore_the_angle_about_their_axis():
@@ -59,21 +68,6 @@ def test_waypoints_inside_the_window_only():
     out = waypoints(times, poses, 0.5, 1.5)
     assert out[0][0] == 0.5 and out[-1][0] == 1.5
     assert waypoints(times, poses, 5.0, 6.0) == []
-
-
-def _worst_miss(times, poses, out, since: float = 0.0) -> float:
-    """How far the key poses' interpolation passes from the trajectory from time `since`,
-    at its worst (m)."""
-    from dishwash.recording.script import interpolate
-    t_key = [t for t, _ in out]
-    worst = 0.0
-    for t, X in zip(times, poses, strict=True):
-        if t < since:
-            continue
-        j = min(int(np.searchsorted(t_key, t, side="right")) - 1, len(out) - 2)
-        (t0, A), (t1, B) = out[j], out[j + 1]
-        worst = max(worst, pose_error(interpolate(A, B, (t - t0) / (t1 - t0)), X))
-    return worst
 
 
 def test_in_the_water_the_key_poses_follow_closer():
