@@ -1,3 +1,6 @@
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from pydrake.multibody.optimization import CalcGridPointsOptions, Toppra
@@ -205,6 +208,32 @@ def test_a_smoothstep_in_time_when_every_grid_fails(monkeypatch):
     np.testing.assert_allclose(q[0], path.value(path.start_time()).ravel(), atol=1e-9)
     np.testing.assert_allclose(retimed.trajectory.value(retimed.duration).ravel(),
                                path.value(path.end_time()).ravel(), atol=1e-9)
+
+
+def test_a_kink_on_a_default_grid_point_is_one_grid_point():
+    """Three evenly spaced waypoints on a line (a smoothed carry gave them): the middle
+    break is on Toppra's default grid and comes back from the kinks an ulp off. Two grid
+    points 3e-17 apart made Drake abort the whole process, so this runs in a subprocess."""
+    code = (
+        "import numpy as np\n"
+        "from dishwash.manipulation import retiming as R\n"
+        "d = np.array([0.0781, -0.0755, -0.0864, -0.0248, -0.0057, 0.0, 0.1599])\n"
+        "p = R.path_through(0.3 + np.array([0 * d, d, 2 * d]))\n"
+        "g = R._gridpoints(R._pieces(p)[0], 'default')\n"
+        "assert np.diff(g).min() > 1e-9 * p.end_time(), np.diff(g).min()\n"
+        "print(R.retime(p, velocity_limits=2.0, acceleration_limits=1.0).optimal_duration)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert float(done.stdout.split()[-1]) > 0
+
+
+def test_close_grid_points_are_merged_keeping_both_ends():
+    merge = retiming._merge_close
+    np.testing.assert_array_equal(merge(np.array([0, 1e-12, 0.5, 1 - 1e-12, 1.0]), 1e-9),
+                                  [0, 0.5, 1.0])
+    np.testing.assert_array_equal(merge(np.array([0.0, 1e-12, 1.0]), 1e-9), [0.0, 1.0])
+    np.testing.assert_array_equal(merge(np.array([0.0, 0.5, 1.0]), 1e-9), [0.0, 0.5, 1.0])
 
 
 def test_retime_validates_its_arguments():

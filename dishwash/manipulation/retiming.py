@@ -46,6 +46,7 @@ TRACKING_ERROR = 0.02  # rad a joint may lag its command (see tracking_accelerat
 #: How long a path that does not move is held (one 1 kHz tick), unless min_duration is longer.
 HOLD_DURATION = 1e-3
 _JUMP_TOLERANCE = 1e-6  # relative jump of a derivative at a break that counts
+_GRID_RESOLUTION = 1e-9  # of the piece's length: grid points closer than this are one
 _KINK_OFFSET = 1e-6  # of the piece's length: the grid point just before a kink
 _STILL_TOLERANCE = 1e-12  # rad: a path (or piece) that moves less than this does not move
 
@@ -251,7 +252,25 @@ def _gridpoints(piece: Trajectory, grid: str) -> np.ndarray:
         kinks = np.asarray(piece.get_segment_times())[_jumps(piece, 2)]
         before = kinks - _KINK_OFFSET * (piece.end_time() - piece.start_time())
         gridpoints = np.unique(np.concatenate([np.ravel(gridpoints), kinks, before]))
-    return gridpoints
+    # A break the grid already holds comes back from the kinks an ulp off: two grid points
+    # that close give Toppra a zero-length step, and Drake aborts the process (a DEMAND in
+    # PiecewiseTrajectory, not an exception).
+    return _merge_close(np.asarray(gridpoints, dtype=float),
+                        _GRID_RESOLUTION * (piece.end_time() - piece.start_time()))
+
+
+def _merge_close(points: np.ndarray, tolerance: float) -> np.ndarray:
+    """Sorted points with each one within `tolerance` of the last kept dropped (the last
+    point is kept, in place of the one before it if those two are that close)."""
+    kept = [points[0]]
+    for x in points[1:-1]:
+        if x - kept[-1] > tolerance:
+            kept.append(x)
+    if len(kept) > 1 and points[-1] - kept[-1] <= tolerance:
+        kept[-1] = points[-1]
+    elif len(points) > 1:
+        kept.append(points[-1])
+    return np.asarray(kept)
 
 
 def _solve(pieces: list[Trajectory], grid: str, v_max: np.ndarray,
