@@ -84,3 +84,57 @@ def test_in_the_water_the_key_poses_follow_closer():
     assert len(fine) > len(coarse)
     # before the water, the coarse tolerance still
     assert sum(t < 2.0 for t, _ in fine) == sum(t < 2.0 for t, _ in coarse)
+
+
+def _tilting_with_jitter(seed: int = 0, spin_noise: float = 0.0):
+    """4 s of a dish whose axis precesses round a 30 degree cone at 0.25 turns a second (a
+    rinse sweeping its wall), tracked at 15 fps with 2 degrees of orientation noise (and
+    `spin_noise` rad about its own axis, as ICP leaves a bowl's)."""
+    rng = np.random.default_rng(seed)
+    times = np.arange(0, 4.0 + 1e-9, 1 / 15)
+    truth, tracked = [], []
+    for t in times:
+        R = (RotationMatrix.MakeZRotation(0.5 * np.pi * t)
+             .multiply(RotationMatrix.MakeXRotation(np.radians(30))))
+        truth.append(RigidTransform(R, [0.3, 0.0, 1.0]))
+        noise = RotationMatrix(_rotvec(rng.normal(0, np.radians(2.0 / 3 ** 0.5), 3)))
+        spin = RotationMatrix.MakeZRotation(rng.normal(0, spin_noise))
+        tracked.append(RigidTransform(R.multiply(noise).multiply(spin), [0.3, 0.0, 1.0]))
+    return times, truth, tracked
+
+
+def _rotvec(v):
+    from scipy.spatial.transform import Rotation
+    return Rotation.from_rotvec(v).as_matrix()
+
+
+def _angle(a: RigidTransform, b: RigidTransform, symmetric: bool) -> float:
+    if symmetric:
+        return float(np.arccos(np.clip(a.rotation().col(2) @ b.rotation().col(2), -1, 1)))
+    return a.rotation().InvertAndCompose(b.rotation()).ToAngleAxis().angle()
+
+
+def test_the_tracked_orientations_jitter_is_fitted_away_and_a_steady_turn_kept():
+    """Frame to frame the tracked orientation jitters by degrees, more than the stream's 5 mm
+    tolerance allows (0.05 rad at the lever arm): every frame became a key pose, and the
+    robot's wrist zigzagged through them. Fitted over 0.3 s either side, the orientations
+    lie nearer the truth (a steady turn is not cut short), and fewer key poses follow it."""
+    from dishwash.learning.waypoints import _smoothed
+    for symmetric, spin in ((False, 0.0), (True, 0.5)):
+        times, truth, tracked = _tilting_with_jitter(spin_noise=spin)
+        fitted = _smoothed(times, tracked, symmetric)
+        raw = np.median([_angle(a, b, symmetric) for a, b in zip(tracked, truth, strict=True)])
+        err = [_angle(a, b, symmetric) for a, b in zip(fitted, truth, strict=True)]
+        assert np.median(err) < 0.65 * raw, (symmetric, np.degrees([np.median(err), raw]))
+        assert max(err) < np.radians(2.0)
+        if symmetric:  # the angle about the axis is the tracker's, untouched
+            for a, b in zip(fitted, tracked, strict=True):
+                x = a.rotation().col(0)
+                assert abs(x @ b.rotation().col(2)) < np.sin(np.radians(3))
+        water = [(0.0, 4.0)]
+        jittery = waypoints(times, tracked, 0.0, 4.0, symmetric=symmetric, in_water=water)
+        assert len(jittery) < len(times)
+        # the same call without the fit: what the policy had before
+        from dishwash.learning import waypoints as module
+        unfitted = module.key_poses(times, tracked, module.WATER_TOLERANCE, symmetric)
+        assert len(jittery) < 0.6 * len(unfitted), (len(jittery), len(unfitted))
