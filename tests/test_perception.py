@@ -353,3 +353,40 @@ def test_perceive_environment_views_keep_the_outlet(synthetic, observation):
     kept = _environment_points(observation)
     assert (synthetic.distance("outlet", kept) < 0.003).sum() > 20
     assert synthetic.distance("lever", kept).min() > 0.005
+
+
+def test_a_lever_on_its_hinge_keeps_only_its_turn_about_the_hinge():
+    """A box-shaped handle's estimate turned 12 degrees about its long axis (as ICP did on
+    lab seed 6) and 30 about the hinge: on the hinge, only the 30 remain, and the model's
+    centroid stays where the estimate put it."""
+    from dishwash.manipulation.perception import on_hinge
+    from dishwash.vision.pose import PoseEstimate
+    model = Cloud(np.random.default_rng(0).uniform([-0.01, -0.02, 0.0], [0.01, 0.02, 0.1],
+                                                   (300, 3)), np.zeros((300, 3)))
+    R_hinge = RotationMatrix.MakeZRotation(0.3)
+    hinge = np.array([0.0, 1.0, 0.0])
+    turned = R_hinge.multiply(RotationMatrix.MakeYRotation(np.radians(30)))
+    wobble = turned.multiply(RotationMatrix.MakeZRotation(np.radians(12)))
+    est = PoseEstimate(RigidTransform(wobble, [0.5, 0.0, 1.1]), 0.9, 0.003, False)
+    fixed = on_hinge(est, model, R_hinge, hinge)
+    assert fixed.X_WO.rotation().InvertAndCompose(turned).ToAngleAxis().angle() < 1e-9
+    c = model.points.mean(axis=0)
+    np.testing.assert_allclose(fixed.X_WO.multiply(c), est.X_WO.multiply(c), atol=1e-12)
+    assert (fixed.fitness, fixed.rmse, fixed.tracked) == (0.9, 0.003, False)
+
+
+def test_the_hinge_is_the_axis_the_demonstration_turned_the_lever_about():
+    from dishwash.manipulation.run import hinges_of
+    R0 = RotationMatrix.MakeZRotation(0.2)
+    poses = [RigidTransform(R0.multiply(RotationMatrix.MakeYRotation(a)), [0.5, 0, 1.1])
+             for a in np.linspace(0, -0.6, 7)]
+    waypoints = [{"time": float(k), "X_WO": X.GetAsMatrix4().tolist()}
+                 for k, X in enumerate(poses)]
+    policy = {"primitives": [
+        {"type": "maintain_contact", "object": "bowl", "parameters": {"waypoints": waypoints}},
+        {"type": "maintain_contact", "object": "lever", "parameters": {"waypoints": waypoints}}]}
+    hinges = hinges_of(policy)
+    assert set(hinges) == {"lever"}  # the hand holds the bowl: it is on no hinge
+    R, axis = hinges["lever"]
+    assert R.InvertAndCompose(R0).ToAngleAxis().angle() < 1e-9
+    assert abs(abs(axis @ [0, 1, 0]) - 1) < 1e-9

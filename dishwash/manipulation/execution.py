@@ -142,16 +142,31 @@ def about_one_axis(poses: list[RigidTransform], scale: float = 1.0) -> list[Rigi
     of a box-shaped handle wobbles ±15 degrees about the others, and a finger following it
     would swing into the faucet beside it. `scale` multiplies the turns."""
     R0 = poses[0].rotation()
+    vectors = _turns(poses)
+    axis = hinge_axis(poses)
+    if axis is None:
+        return list(poses)
+    return [RigidTransform(R0.multiply(RotationMatrix(AngleAxis(scale * float(v @ axis), axis))),
+                           X.translation()) for v, X in zip(vectors, poses, strict=True)]
+
+
+def _turns(poses: list[RigidTransform]) -> np.ndarray:
+    """The rotation vector of each pose's turn from the first (in the first's frame)."""
+    R0 = poses[0].rotation()
     vectors = []
     for X in poses:
         aa = R0.InvertAndCompose(X.rotation()).ToAngleAxis()
         vectors.append(aa.angle() * aa.axis())
-    vectors = np.asarray(vectors)
-    if np.linalg.norm(vectors, axis=1).max() < 1e-6:
-        return list(poses)
-    axis = np.linalg.svd(vectors, full_matrices=False)[2][0]
-    return [RigidTransform(R0.multiply(RotationMatrix(AngleAxis(scale * float(v @ axis), axis))),
-                           X.translation()) for v, X in zip(vectors, poses, strict=True)]
+    return np.asarray(vectors)
+
+
+def hinge_axis(poses: list[RigidTransform]) -> np.ndarray | None:
+    """The axis (in the first pose's frame) an object on a hinge turns about in `poses`:
+    the principal direction of the turns' rotation vectors; None if it does not turn."""
+    vectors = _turns(poses)
+    if len(vectors) < 2 or np.linalg.norm(vectors, axis=1).max() < 1e-6:
+        return None
+    return np.linalg.svd(vectors, full_matrices=False)[2][0]
 
 
 def object_trajectory(primitive: dict, X_WO_now: RigidTransform, references_now: dict,

@@ -10,15 +10,16 @@ of it into the planner's collision model. Nothing here reads ground truth.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
 import open3d as o3d
 import trimesh
+from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import Box, Capsule, Cylinder, Sphere
-from pydrake.math import RigidTransform
+from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.sensors import ImageDepth16U, ImageRgba8U
@@ -134,11 +135,13 @@ def perceive(views: dict[str, tuple[np.ndarray, np.ndarray]], cameras: list[Came
              segmenter, prompts: dict[str, str], models: dict[str, Cloud],
              robot_near, workspace: Workspace, previous: dict | None = None,
              priors: dict | None = None, time: float = 0.0,
-             stride: int = 1) -> SceneObservation:
+             stride: int = 1, hinges: dict | None = None) -> SceneObservation:
     """One look at the scene. `views` maps each camera to (rgb, depth in m); `robot_near`
     tells the robot's points; `models` holds the policy's object model clouds (frame O);
-    `previous` the last estimates to track from, `priors` orientations to start from."""
-    previous, priors = previous or {}, priors or {}
+    `previous` the last estimates to track from, `priors` orientations to start from;
+    `hinges` {object: (R_WO, axis)}: an object that only turns about that axis from R_WO
+    (`on_hinge`)."""
+    previous, priors, hinges = previous or {}, priors or {}, hinges or {}
     keys = {o: color_word(p) or o for o, p in prompts.items()}
     masks = {}
     for cam in cameras:
@@ -159,6 +162,8 @@ def perceive(views: dict[str, tuple[np.ndarray, np.ndarray]], cameras: list[Came
             missing[name] = f"{prompts[name]!r} not seen ({len(cloud)} points)"
             continue
         est = _pose(model, cloud, previous.get(name), priors.get(name))
+        if name in hinges:
+            est = on_hinge(est, model, *hinges[name])
         if not est.ok:
             missing[name] = f"{prompts[name]!r} could not be posed (fitness {est.fitness:.2f})"
             continue
@@ -219,6 +224,24 @@ def _pose(model: Cloud, cloud: Cloud, previous, prior) -> PoseEstimate:
     X0 = RigidTransform(R, cloud.points.mean(axis=0) - R.multiply(model.points.mean(axis=0)))
     near = estimate_pose(model, cloud, PoseEstimate(X0, 1.0, 0.0, True))
     return near if near.tracked and near.fitness >= best.fitness - PRIOR_SLACK else best
+
+
+def on_hinge(est: PoseEstimate, model: Cloud, R_hinge: RotationMatrix,
+             axis: np.ndarray) -> PoseEstimate:
+    """The estimate with its orientation's turn from R_hinge kept only about `axis` (in
+    R_hinge's frame; the twist of a swing-twist decomposition), the model's centroid where
+    the estimate put it. A lever's handle is a small box seen by a few hundred noisy
+    points: ICP turned it 10-18 degrees about its long axis (lab seed 6), which a handle on
+    a hinge cannot do, and every push was placed into the faucet beside it."""
+    X = est.X_WO
+    q = (R_hinge.inverse().multiply(X.rotation())).ToQuaternion()
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    along = float(np.dot([q.x(), q.y(), q.z()], a))
+    angle = 2.0 * np.arctan2(along, q.w())
+    R = R_hinge.multiply(RotationMatrix(AngleAxis(angle, a)))
+    c = model.points.mean(axis=0)
+    p = X.multiply(c) - R.multiply(c)
+    return replace(est, X_WO=RigidTransform(R, p))
 
 
 def flatten_supports(cloud: Cloud, threshold: float = 0.03, bin_size: float = 0.005,
@@ -287,9 +310,9 @@ class ScenePerception(LeafSystem):
     def __init__(self, cameras: list[CameraInfo], segmenter, prompts: dict[str, str],
                  models: dict[str, Cloud], X_WBase: RigidTransform,
                  workspace: Workspace | None = None, stride: int = 1,
-                 priors: dict | None = None):
+                 priors: dict | None = None, hinges: dict | None = None):
         super().__init__()
-        self._priors = dict(priors or {})
+        self._priors, self._hinges = dict(priors or {}), dict(hinges or {})
         self._cameras, self._segmenter = cameras, segmenter
         self._prompts, self._models = dict(prompts), dict(models)
         self._workspace, self._stride = workspace or Workspace(), stride
@@ -316,5 +339,6 @@ class ScenePerception(LeafSystem):
         output.set_value(perceive(
             views, self._cameras, self._segmenter, self._prompts, self._models,
             lambda p: self._robot.near(p, q, opening), self._workspace,
-            priors=self._priors, time=context.get_time(), stride=self._stride))
+            priors=self._priors, time=context.get_time(), stride=self._stride,
+            hinges=self._hinges))
 

@@ -26,7 +26,7 @@ from pydrake.systems.primitives import VectorLogSink
 from dishwash.config import Scenario
 from dishwash.learning.policy import PolicyError, load_policy
 from dishwash.manipulation.command import FrankaPdCommand, limit_violations
-from dishwash.manipulation.execution import PolicyExecutor, matrix
+from dishwash.manipulation.execution import PolicyExecutor, hinge_axis, holds_object, matrix
 from dishwash.manipulation.motion import IkSolver, RrtConnectPlanner
 from dishwash.manipulation.perception import ScenePerception, model_cloud
 from dishwash.manipulation.proposals import PoseProposer
@@ -81,6 +81,21 @@ def prompts_for(policy: dict, overrides: dict | None = None) -> dict[str, str]:
     return prompts
 
 
+def hinges_of(policy: dict) -> dict:
+    """{object: (R_WO at the demonstration's first turn, the hinge axis in that frame)} for
+    each object the hand pushes rather than holds and the demonstration turned (the lever)."""
+    out = {}
+    for prim in policy["primitives"]:
+        obj = prim["object"]
+        if prim["type"] != "maintain_contact" or holds_object(obj) or obj in out:
+            continue
+        poses = [matrix(w["X_WO"]) for w in prim["parameters"].get("waypoints", [])]
+        axis = hinge_axis(poses) if poses else None
+        if axis is not None:
+            out[obj] = (poses[0].rotation(), axis)
+    return out
+
+
 def execution_diagram(policy: dict, root: Path, scenario: Scenario, *, segmenter: str = "color",
                       prompts: dict | None = None, seed: int = 0, work_dir: Path | None = None,
                       meshcat=None, gsam_weights: Path | None = None):
@@ -108,7 +123,7 @@ def execution_diagram(policy: dict, root: Path, scenario: Scenario, *, segmenter
     perception = builder.AddNamedSystem("perception", ScenePerception(
         cams, make_segmenter(segmenter, gsam_weights=gsam_weights), prompts, models,
         kitchen.X_WRobotBase,
-        priors=priors))
+        priors=priors, hinges=hinges_of(policy)))
     executor = builder.AddNamedSystem("executor", PolicyExecutor(
         policy, root, q_home=scenario.q0, work_dir=work_dir))
     proposer = builder.AddNamedSystem("proposer", PoseProposer())
