@@ -414,3 +414,28 @@ def test_a_failure_with_the_dish_in_the_hand_lets_go_before_backing_out(tmp_path
     reaching = Progress(primitive=0, phase="reach", step=2, grasp=None)
     p = executor._fail(context, reaching, 1.0, "motion_planning", "no proposal reaches it")
     assert p.phase == "retreat" and p.request.kind == "move"
+
+
+def test_the_support_is_the_top_of_the_parts_under_the_dish(tmp_path):
+    """The counter's convex parts under a fork (their tops 3-5 mm proud of it, as the
+    reconstruction leaves them) and a sink wall beside it 5 cm lower: the support is the
+    counter's top. Parts elsewhere, or above the dish's base, do not count."""
+    from dishwash.manipulation.execution import support_top
+
+    def part(name, lo, hi):
+        path = tmp_path / f"{name}.obj"
+        box = trimesh.creation.box(np.subtract(hi, lo))
+        box.apply_translation(np.add(lo, hi) / 2)
+        box.export(path)
+        return str(path)
+
+    parts = (part("a", [0.0, -0.1, 0.8], [0.2, 0.0, 0.903]),
+             part("b", [0.2, -0.1, 0.8], [0.4, 0.0, 0.905]),
+             part("sink", [0.0, 0.0, 0.8], [0.4, 0.02, 0.855]),
+             part("far", [1.0, 1.0, 0.8], [1.2, 1.2, 0.95]),
+             part("faucet", [0.1, -0.05, 0.9], [0.12, -0.03, 1.2]))
+    fork = np.column_stack([np.linspace(0.1, 0.3, 50), np.full(50, -0.03),
+                            np.linspace(0.897, 0.91, 50)])
+    assert support_top(parts, fork) == pytest.approx(0.904)
+    assert support_top((), fork) is None
+    assert support_top(parts[3:4], fork) is None

@@ -325,3 +325,50 @@ def test_an_open_mesh_is_pinched_on_its_local_hull():
     assert grasps
     assert any(abs(g.X_OG.rotation().col(1)[0]) > 0.9 and g.width == pytest.approx(0.016, abs=2e-3)
                for g in grasps)
+
+
+def _noisy_fork_handle(seed: int = 0) -> trimesh.Trimesh:
+    """A 16 mm wide, 4 mm thick handle lying along y on a counter at z = 0, reconstructed
+    as depth noise leaves it: its top surface only, jittered by a few millimetres."""
+    rng = np.random.default_rng(seed)
+    handle = trimesh.creation.box((0.016, 0.12, 0.004)).subdivide().subdivide()
+    handle.apply_translation([0.0, 0.0, 0.002])
+    top = handle.submesh([np.flatnonzero(handle.face_normals[:, 2] > -0.5)], append=True)
+    top.vertices += rng.normal(0.0, 0.002, top.vertices.shape)
+    return top
+
+
+def test_a_flat_handle_is_pinched_from_its_support_across_its_width():
+    """A fork lying on the counter (its model 2 cm thick at most above the support): the
+    fingers close level across the handle, approach from above, and their tips aim
+    SUPPORT_PRESS under the counter, the pads' lowest spheres no higher than the handle."""
+    from dishwash.manipulation.grasps import PAD_REACH, SUPPORT_PRESS, _finger_points
+    mesh = _noisy_fork_handle()
+    X_WO = RigidTransform(RotationMatrix.MakeZRotation(0.4), [0.3, -0.4, 0.9])
+    grasps = grasps_at(mesh, [0.0, 0.01, 0.004], X_WO, support=0.0)
+    assert grasps and all(g.support for g in grasps)
+    assert all(g.width < MAX_WIDTH for g in grasps)
+    best = grasps[0]
+    R = best.X_OG.rotation()
+    assert abs(R.col(1)[0]) > 0.98 and abs(R.col(1)[2]) < 1e-9  # level, across the handle
+    assert R.col(2)[2] < -0.99  # from above
+    assert best.width == pytest.approx(0.016, abs=0.006)
+    fingers = best.X_OG.multiply(_finger_points(best.opening).T).T
+    assert fingers[:, 2].min() == pytest.approx(-SUPPORT_PRESS, abs=1e-9)
+    assert (best.X_OG.translation() + PAD_REACH * R.col(2))[2] < 0.004
+    # the approach is tilted about the closing axis only, never beyond 25 degrees
+    assert all(g.X_OG.rotation().col(2)[2] < -np.cos(np.radians(25.01)) for g in grasps)
+    assert all(abs(g.X_OG.rotation().col(1)[2]) < 1e-9 for g in grasps)
+
+
+def test_a_dish_that_stands_tall_is_grasped_as_before_with_a_support():
+    """A support changes nothing for a dish whose model stands higher than FLAT above it."""
+    cup = trimesh.creation.cylinder(radius=0.03, height=0.08)
+    cup.apply_translation([0, 0, 0.04])
+    X_WO = RigidTransform([0.3, -0.4, 0.9])
+    plain = grasps_at(cup, [0.03, 0.0, 0.05], X_WO)
+    supported = grasps_at(cup, [0.03, 0.0, 0.05], X_WO, support=0.0)
+    assert plain and len(plain) == len(supported)
+    assert not any(g.support for g in supported)
+    for a, b in zip(plain, supported, strict=True):
+        np.testing.assert_array_equal(a.X_OG.GetAsMatrix4(), b.X_OG.GetAsMatrix4())

@@ -153,6 +153,31 @@ def test_held_object_is_carried(parts_dir, free_model):
     assert carrying.config_free(Q_LEFT)
 
 
+def test_fingers_may_rest_on_a_counter_with_their_own_padding(parts_dir, free_model):
+    """The fingertips 5 mm into a counter (a pinch of a flat fork from it): the model with
+    the fingers' padding at -12 mm lets them be; the hand above is still padded as usual,
+    and a planning margin adds to the fingers' padding without undoing it."""
+    down = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.5, 0.0, 0.3])
+    q0 = solve_ik(free_model, down, Q_READY, rng=np.random.default_rng(0)).q
+    tips = down.multiply([0.0, 0.0, 0.015])  # the fingertips' level
+    counter = MeshBody("counter", (box_part(parts_dir, "counter", tips + [-0.2, -0.2, -0.1],
+                                            tips + [0.2, 0.2, 0.005]),))
+    strict = build_planning_model(X_WBase=BASE, bodies=[counter], padding=0.003)
+    resting = build_planning_model(X_WBase=BASE, bodies=[counter], padding=0.003,
+                                   finger_padding=-0.012)
+    assert not strict.config_free(q0)
+    assert resting.config_free(q0)
+    with resting.margin(0.002):
+        assert resting.config_free(q0)  # -12 + 2 mm still lets 5 mm in
+    with resting.margin(0.008):
+        assert not resting.config_free(q0)
+    assert resting.config_free(q0)  # restored
+    # lowered 1.5 cm more, the fingers are 2 cm in: deeper than their padding lets them be
+    lower = down.multiply(RigidTransform([0.0, 0.0, 0.015]))
+    q = solve_ik(free_model, lower, q0, rng=np.random.default_rng(0)).q
+    assert not resting.config_free(q)
+
+
 # --- inverse kinematics ---------------------------------------------------------------------
 
 def test_ik_reaches_a_reachable_pose(free_model):

@@ -20,6 +20,7 @@ this system and the FrankaPdCommand is computed once per step.
 
 from __future__ import annotations
 
+import functools
 import logging
 import tempfile
 from dataclasses import dataclass, field, replace
@@ -205,6 +206,36 @@ def object_trajectory(primitive: dict, X_WO_now: RigidTransform, references_now:
     return out
 
 
+@functools.lru_cache(maxsize=4)
+def _part_tops(parts: tuple) -> np.ndarray:
+    """(x_min, y_min, x_max, y_max, z_max) of each convex part."""
+    out = []
+    for part in parts:
+        v = trimesh.load(part, force="mesh").vertices
+        out.append([*v[:, :2].min(axis=0), *v[:, :2].max(axis=0), v[:, 2].max()])
+    return np.asarray(out).reshape(-1, 5)
+
+
+def support_top(parts: tuple, points_W: np.ndarray, around: float = 0.03,
+                reach: float = 0.02, layer: float = 0.01) -> float | None:
+    """The height (world z) of what an object lies on, as the reconstructed environment has
+    it. Of the convex parts under the object's footprint (its posed points' extent, `around`
+    m wider) whose tops stand at most `reach` above its lowest points (the 5th percentile:
+    a flat fork's reconstructed counter stands above half its points), the median top of
+    those within `layer` of the highest (the sink's walls beside a counter are lower).
+    None if there are none."""
+    if not parts or not len(points_W):
+        return None
+    tops = _part_tops(parts)
+    lo, hi = points_W[:, :2].min(axis=0) - around, points_W[:, :2].max(axis=0) + around
+    base = float(np.percentile(points_W[:, 2], 5))
+    z = tops[(tops[:, 0] < hi[0]) & (tops[:, 2] > lo[0]) & (tops[:, 1] < hi[1])
+             & (tops[:, 3] > lo[1]) & (tops[:, 4] < base + reach), 4]
+    if not len(z):
+        return None
+    return float(np.median(z[z > z.max() - layer]))
+
+
 def holds_object(name: str) -> bool:
     """The hand holds the dishes; it pushes the faucet's lever."""
     return name != "lever"
@@ -386,7 +417,8 @@ class PolicyExecutor(LeafSystem):
         request = self._request(p, t, q_now, kind="move", retreat=RETREAT,
                                 q_goal=self._q_home, bodies=p.environment,
                                 opening=self._release(p) if opening is None else opening,
-                                label="recover")
+                                label="recover",
+                                grasps=(p.grasp,) if p.grasp is not None else ())
         return replace(p, phase="retreat", step=p.step + 1, request=request, grasp=None)
 
     def _update(self, context, state) -> None:
@@ -557,7 +589,8 @@ class PolicyExecutor(LeafSystem):
         if phase == "open":
             request = self._request(p, t, q_end, kind="move", retreat=RETREAT,
                                     q_goal=self._q_home, bodies=self._bodies(p, {}),
-                                    opening=self._release(p), label="retreat")
+                                    opening=self._release(p), label="retreat",
+                                    grasps=(p.grasp,) if p.grasp is not None else ())
             return replace(p, phase="retreat", step=p.step + 1, request=request)
         return self._fail(context, p, t, "other", f"unknown phase {phase}")
 
@@ -582,9 +615,14 @@ class PolicyExecutor(LeafSystem):
         symmetry = self._policy["objects"][obj]["symmetry"]
         maintain = self._maintain_for(p.primitive)
         grasps = []
+        support = None
+        if holds_object(obj) and "environment" in prim["parameters"].get("contact_set_start", []):
+            top = support_top(tuple(part for b in p.environment for part in b.parts),
+                              X_WO.multiply(self._meshes[obj].vertices.T).T)
+            support = None if top is None else top - X_WO.translation()[2]
         for c in prim["parameters"].get("contact_locations_O", []):
             if holds_object(obj):
-                found = grasps_at(self._meshes[obj], c, X_WO)
+                found = grasps_at(self._meshes[obj], c, X_WO, support=support)
             else:
                 found = push_contacts(self._meshes[obj], c, X_WO, push_direction(maintain, c))
             grasps += found[:GRASPS_PER_LOCATION if holds_object(obj) else PUSHES_PER_LOCATION]

@@ -36,6 +36,14 @@ TIP_HEIGHT = 0.035  # m above the object's base the fingertips should stay
 # its side, enough to pass a flaring bowl's rim that the reconstructed model puts 5 mm in
 APPROACH_SPARE = 0.05
 LOCAL_HULL = 0.03  # m round the contact: the part of an open mesh a pinch closes on
+# A pinch of a flat dish (a fork, 4 mm thick) from what it lies on: the pads' lowest spheres
+# are 2 mm above the fingertips, so the fingertips rest on the counter, as the demonstrator's
+# did. They aim this far below the counter's reconstructed top (which stands 3-5 mm proud of
+# the real one): the arm's soft joints then press them on it with a few newtons.
+SUPPORT_PRESS = 0.006
+SUPPORT_APPROACH = np.cos(np.radians(25.0))  # such a pinch comes from within 25 deg of above
+PAD_REACH = 0.013  # m from the tcp along the approach to the pads' lowest spheres
+FLAT = 0.02  # m: a dish whose model stands less than this above its support is pinched so
 
 
 @dataclass(frozen=True)
@@ -48,6 +56,7 @@ class Grasp:
     # +x their front (the links above the pads bend ahead, toward what is pushed), -x their
     # back (the bent links stay behind), +-y a side (the bent links stand beside the push)
     push_face: tuple = (1.0, 0.0, 0.0)
+    support: bool = False  # a pinch with the fingertips resting on what the object lies on
 
     @property
     def opening(self) -> float:
@@ -187,11 +196,15 @@ def antipodal_pair(query: MeshQuery, point: np.ndarray, axis: np.ndarray,
 
 def grasps_at(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, *, axes: int = 48,
               approaches: int = 12, max_offset: float = 0.03,
-              limit: int = 40) -> list[Grasp]:
+              limit: int = 40, support: float | None = None) -> list[Grasp]:
     """Antipodal, collision-free grasps near `contact_O`, best first (empty when none).
     On a mesh that is not closed (a flat fork's reconstruction has no underside) a line
     enters and never leaves: the closing axes are then found on the convex hull of its
-    part within LOCAL_HULL of the contact (the fingers' path is still checked on the mesh)."""
+    part within LOCAL_HULL of the contact (the fingers' path is still checked on the mesh).
+    `support`: the height (m, along the world's up, from the object frame's origin) of what
+    the object lies on. If the object is FLAT, its closing axes are level and a grasp whose
+    fingers would reach below the support, coming from above, is raised until the fingertips
+    rest on it (SUPPORT_PRESS), if its contact stays within the pads (`Grasp.support`)."""
     query = MeshQuery(mesh)
     c, _ = query.closest(np.asarray(contact_O, float))
     pairs = query
@@ -208,6 +221,8 @@ def grasps_at(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, *, axes: i
     probes = [c] + [c + 0.01 * d for d in _directions(14)] + [c + h * up for h in (0.01, 0.02)]
     lines = [(p, axis) for axis in _directions(axes) for p in probes
              if axis[np.argmax(np.abs(axis))] > 0]  # +axis and -axis cross at the same pair
+    if support is not None and float(np.max(mesh.vertices @ up)) - support < FLAT:
+        return flat_pinches(mesh, c, up, support, query)[:limit]
     for probe, line in lines:
         pair = antipodal_pair(pairs, probe, line)
         if pair is None:
@@ -241,6 +256,56 @@ def grasps_at(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, *, axes: i
                          - 20.0 * max(0.0, TIP_HEIGHT - tip))
                 out.append(Grasp(X_OG, float(width), score))
     return diverse(sorted(out, key=lambda g: -g.score))[:limit]
+
+
+def flat_pinches(mesh: trimesh.Trimesh, c: np.ndarray, up: np.ndarray, support: float,
+                 query: MeshQuery, tilts: int = 3) -> list[Grasp]:
+    """Pinches of a flat object at the surface point `c` (object frame; `up` the world's up
+    in it, `support` the height along it of what the object lies on), with the fingertips
+    resting on the support. Depth noise hides a 4 mm fork's edges (its reconstruction is a
+    lens 2 cm thick), so the closing axis is not found antipodally but from the footprint:
+    level, across the narrowest extent of the model within LOCAL_HULL of `c`, as wide as the
+    model is there. The approach comes from above, tilted up to SUPPORT_APPROACH about the
+    closing axis, the wrist to either side; the tcp is lowered until the fingertips are
+    SUPPORT_PRESS below the support, if the pads' lowest spheres are then no higher than
+    the object's top there. Best (most upright) first."""
+    near = mesh.vertices[np.linalg.norm(mesh.vertices - c, axis=1) < LOCAL_HULL]
+    if len(near) < 4:
+        return []
+    flat = near - np.outer(near @ up, up)
+    centre2 = flat.mean(axis=0)
+    _, _, vt = np.linalg.svd(flat - centre2, full_matrices=False)
+    axis = vt[1] - (vt[1] @ up) * up  # the narrow one of the two in-plane directions
+    axis /= np.linalg.norm(axis)
+    along = (flat - centre2) @ axis
+    width = float(np.percentile(along, 95) - np.percentile(along, 5))
+    if not 1e-3 < width <= MAX_WIDTH:
+        return []
+    top = float(np.percentile(near @ up, 95))
+    centre = centre2 + float(np.mean(along[(along > np.percentile(along, 5))
+                                          & (along < np.percentile(along, 95))])) * axis
+    centre = centre - (centre @ up) * up + top * up
+    fingers = _finger_points(approach_opening(width))
+    out = []
+    side = np.cross(axis, up)
+    for sign, k in itertools.product((1.0, -1.0), range(-tilts + 1, tilts)):
+        tilt = np.arccos(SUPPORT_APPROACH) * k / max(1, tilts - 1)
+        a = -np.cos(tilt) * up + np.sin(tilt) * side
+        y = sign * axis
+        R = RotationMatrix(np.column_stack([np.cross(y, a), y, a]))
+        # lowered until the fingers' lowest point is SUPPORT_PRESS under the support
+        X = RigidTransform(R, centre)
+        lowest = float(np.min(X.multiply(fingers.T).T @ up))
+        X_OG = RigidTransform(R, centre + (lowest - support + SUPPORT_PRESS) / np.cos(tilt) * a)
+        pads = float((X_OG.translation() + PAD_REACH * a) @ up)
+        if pads > top:
+            continue
+        path = np.vstack([X_OG.multiply((fingers - [0, 0, d]).T).T
+                          for d in np.linspace(APPROACH / 6, APPROACH, 6)])
+        if query.distance(path).min() < FINGER_CLEARANCE:
+            continue
+        out.append(Grasp(X_OG, width, float(np.cos(tilt)), support=True))
+    return sorted(out, key=lambda g: -g.score)
 
 
 def diverse(grasps: list[Grasp], angle: float = np.radians(25.0)) -> list[Grasp]:

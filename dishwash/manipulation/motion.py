@@ -24,7 +24,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
 from dishwash.learning.waypoints import interpolate
-from dishwash.manipulation.grasps import Grasp
+from dishwash.manipulation.grasps import SUPPORT_PRESS, Grasp
 from dishwash.manipulation.messages import StepMemo, step_key
 from dishwash.manipulation.planning import rrt_connect, solve_ik_path
 from dishwash.manipulation.planning_model import build_planning_model
@@ -38,6 +38,11 @@ GRASPS_PER_PROPOSAL = 4  # the best grasps tried with each proposal
 MAX_JUMP = 0.5  # rad between successive IK answers of a carried path before RRT joins them
 FILL_DEPTH = 3  # halvings of a carried step whose joint segment collides (_fill_in)
 PADDING = 0.003  # m kept between the robot and the reconstructed kitchen
+# m: the fingers' padding to the reconstructed kitchen while they pinch a flat dish from the
+# counter (Grasp.support): their tips aim SUPPORT_PRESS below its top, and the pads' spheres
+# reach 2 mm past the fingers' boxes. The hand and the arm keep PADDING, and the fingers are
+# checked at PADDING wherever the dish is in the air (`_carried_free`).
+FINGERS_ON_SUPPORT = -(SUPPORT_PRESS + 0.006)
 KINEMATIC_RETRIES = 4  # more random seeds for a single pose whose first answer collides
 
 
@@ -64,15 +69,19 @@ class _Models:
         self._X_WBase = X_WBase
         self._memo: dict = {}
 
-    def get(self, bodies: tuple, touching: tuple = (), opening: float = 0.08):
+    def get(self, bodies: tuple, touching: tuple = (), opening: float = 0.08,
+            grasp: Grasp | None = None):
+        """The model; with a `grasp` that pinches from the support, its fingers padded by
+        FINGERS_ON_SUPPORT."""
+        fingers = FINGERS_ON_SUPPORT if grasp is not None and grasp.support else None
         key = (tuple((b.name, b.parent, tuple(np.round(b.X_PB.GetAsMatrix4(), 6).ravel()))
-                     for b in bodies), tuple(touching), round(opening, 4))
+                     for b in bodies), tuple(touching), round(opening, 4), fingers)
         if key not in self._memo:
             if len(self._memo) > 32:
                 self._memo.clear()
             self._memo[key] = build_planning_model(
                 X_WBase=self._X_WBase, bodies=bodies, opening=opening, touching=touching,
-                padding=PADDING)
+                padding=PADDING, finger_padding=fingers)
         return self._memo[key]
 
 
@@ -117,6 +126,11 @@ def _free_axis(request, grasp: Grasp) -> tuple | None:
     return X_GO.translation(), X_GO.rotation().col(2)
 
 
+def _last_grasp(request) -> Grasp | None:
+    """The grasp a move after letting go backs out of (its fingertips may rest on the rack)."""
+    return request.grasps[0] if request.grasps else None
+
+
 def _without_held(bodies: tuple) -> tuple:
     return tuple(b for b in bodies if b.parent != "hand")
 
@@ -134,7 +148,7 @@ def plan_ik(request, proposals: list, models: _Models, rng: np.random.Generator)
         return IkPlan(step, np.asarray([request.q_start]))
     if request.kind == "move":
         model = models.get(_without_held(request.bodies), request.touching,
-                           request.opening)
+                           request.opening, _last_grasp(request))
         if request.retreat <= 0:
             return IkPlan(step, np.asarray([request.q_start]))
         X = model.X_WG(request.q_start)
@@ -162,7 +176,7 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
             if tried >= MAX_TRIES:
                 break
             tried += 1
-            reach_model = models.get(request.bodies, request.touching, grasp.opening)
+            reach_model = models.get(request.bodies, request.touching, grasp.opening, grasp)
             X_OG = proposal.grip().multiply(grasp.X_OG)
             X_WG = X_WO.multiply(X_OG)
             # The grasp first (the hardest pose, near the support), then back out along
@@ -186,7 +200,7 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                 # carried, the object is in the hand, not where it stood
                 carry = models.get(tuple(b for b in _without_held(request.bodies)
                                          if b.name not in request.touching), (),
-                                   max(grasp.width, 0.0))
+                                   max(grasp.width, 0.0), grasp)
                 axis = _free_axis(request, grasp)
                 bad = next(((k, f) for k, X in enumerate(_subsample(follow, FEASIBILITY_POSES))
                             if not (f := _reachable(models, carry, X, (r.q[-1], request.q_start),
@@ -276,7 +290,7 @@ def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None,
 
 def _plan_follow(request, proposals, models, rng) -> IkPlan:
     grasp = request.grasps[0]
-    model = models.get(_without_held(request.bodies), request.touching, grasp.width)
+    model = models.get(_without_held(request.bodies), request.touching, grasp.width, grasp)
     reasons = []
     checked, q_checked = request.carry or (None, None)
     # the one the reach checked first, from the configurations it found
@@ -400,7 +414,8 @@ def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) 
     elif request.kind == "reach":  # the hand opens only as far as the grasp needs
         opening = message["opening"] = plan.grasp.opening
     model = models.get(_without_held(request.bodies) if request.kind == "follow"
-                       else request.bodies, request.touching, opening)
+                       else request.bodies, request.touching, opening,
+                       plan.grasp if request.kind in ("reach", "follow") else _last_grasp(request))
     if request.kind == "follow":
         joined = _join_jumps(request, plan, models, rng)
         if joined is None:
@@ -431,7 +446,9 @@ def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) 
         return JointPath(**message, failure=f"motion planning: the held object collides "
                          f"while it is carried ({request.label})")
     if request.kind == "move" and request.q_goal is not None:
-        home = rrt_connect(model, path[-1], request.q_goal, rng=rng)
+        # away from where the fingertips rested, with every padding as usual
+        home = rrt_connect(models.get(request.bodies, request.touching, opening), path[-1],
+                           request.q_goal, rng=rng)
         if home is None:
             return JointPath(**message, failure="motion planning: no path home")
         path += list(home[1:])

@@ -59,6 +59,7 @@ SELF_PADDING = 0.001
 #: at the model's padding at any resolution.
 PLANNING_MARGIN = 0.002
 #: Arm link pairs whose capsules always overlap (two joints apart).
+_FINGERS = ("fr3_leftfinger", "fr3_rightfinger")
 _NEIGHBOUR_LINKS = tuple((f"fr3_link{i}", f"fr3_link{i + 2}") for i in range(6))
 _SERIAL = Parallelism(1)
 _RGBA = {"world": (0.6, 0.6, 0.65, 0.5), "hand": (0.9, 0.6, 0.2, 0.7)}
@@ -80,7 +81,7 @@ class PlanningModel:
     def __init__(self, diagram: RobotDiagram, checker: SceneGraphCollisionChecker,
                  fr3: ModelInstanceIndex, hand: ModelInstanceIndex,
                  environment: ModelInstanceIndex, opening: float, padding: float,
-                 body_names: dict[str, tuple[str, ...]]):
+                 body_names: dict[str, tuple[str, ...]], finger_padding: float | None = None):
         self.diagram = diagram
         self.plant: MultibodyPlant = diagram.plant()
         self.scene_graph = diagram.scene_graph()
@@ -88,6 +89,7 @@ class PlanningModel:
         self.fr3, self.hand, self.environment = fr3, hand, environment
         self.opening, self.padding = float(opening), float(padding)
         self.body_names = body_names
+        self.finger_padding = finger_padding
         plant = self.plant
         self.tcp = plant.GetFrameByName("tcp", hand)
         arm = [plant.GetJointByName(n, fr3) for n in FR3_JOINTS]
@@ -177,10 +179,21 @@ class PlanningModel:
         saved = np.array(self.checker.GetPaddingMatrix(), copy=True)
         self.checker.SetPaddingAllRobotEnvironmentPairs(self.padding + margin)
         self.checker.SetPaddingAllRobotRobotPairs(SELF_PADDING + margin)
+        self._set_finger_padding(margin)
         try:
             yield self
         finally:
             self.checker.SetPaddingMatrix(saved)
+
+    def _set_finger_padding(self, margin: float = 0.0) -> None:
+        """The fingers' own padding to the environment's bodies, if the model has one."""
+        if self.finger_padding is None:
+            return
+        for finger in _FINGERS:
+            body = self.plant.GetBodyByName(finger, self.hand)
+            for name in self.body_names.get("world", ()):
+                self.checker.SetPaddingBetween(body, self.body(name),
+                                               self.finger_padding + margin)
 
     def within_limits(self, q7, tolerance: float = 1e-9) -> bool:
         """All seven joints within [lower, upper] (give or take `tolerance` rad)?"""
@@ -245,14 +258,18 @@ def _add_mesh_body(plant: MultibodyPlant, instance: ModelInstanceIndex, body: Me
 
 def build_planning_model(*, X_WBase: RigidTransform, bodies: Sequence[MeshBody],
                          opening: float = 0.08, padding: float = 0.005,
-                         touching: Sequence[str] = ()) -> PlanningModel:
+                         touching: Sequence[str] = (),
+                         finger_padding: float | None = None) -> PlanningModel:
     """The planning model of the FR3 (base at X_WBase), its hand (fingers held at `opening`)
     and the reconstructed `bodies`: a `RobotDiagram` (continuous plant) and a
     `SceneGraphCollisionChecker` with `padding` (m) between robot and environment.
 
     `touching`: names of world bodies the hand and fingers may touch (the object being
     grasped); their collisions with the hand and the fingers are filtered, the arm links are
-    still checked against them. Raises ValueError on a bad body, opening or padding.
+    still checked against them. `finger_padding` (m, may be negative): the fingers' own
+    padding to the world bodies in the checker (a pinch of a flat dish rests the fingertips
+    on the reconstructed counter; `InverseKinematics`' distance constraints do not see it).
+    Raises ValueError on a bad body, opening or padding.
     """
     start = time.perf_counter()
     bodies = tuple(bodies)
@@ -275,7 +292,7 @@ def build_planning_model(*, X_WBase: RigidTransform, bodies: Sequence[MeshBody],
     def geometries(*rigid: RigidBody) -> GeometrySet:
         return GeometrySet([g for b in rigid for g in plant.GetCollisionGeometriesForBody(b)])
 
-    fingers = [plant.GetBodyByName(n, hand) for n in ("fr3_leftfinger", "fr3_rightfinger")]
+    fingers = [plant.GetBodyByName(n, hand) for n in _FINGERS]
     hand_body = plant.GetBodyByName("fr3_hand", hand)
     declaration = CollisionFilterDeclaration()
     for a, b in _NEIGHBOUR_LINKS:
@@ -294,7 +311,9 @@ def build_planning_model(*, X_WBase: RigidTransform, bodies: Sequence[MeshBody],
         model=diagram, robot_model_instances=[fr3, hand], edge_step_size=EDGE_STEP,
         env_collision_padding=padding, self_collision_padding=SELF_PADDING)
     names = {k: tuple(r.name() for r in v) for k, v in added.items()}
-    model = PlanningModel(diagram, checker, fr3, hand, environment, opening, padding, names)
+    model = PlanningModel(diagram, checker, fr3, hand, environment, opening, padding, names,
+                          finger_padding)
+    model._set_finger_padding()
     parts = sum(len(b.parts) for b in bodies)
     logger.info("planning model: %d bodies, %d convex parts, built in %.0f ms",
                 len(bodies), parts, 1e3 * (time.perf_counter() - start))
