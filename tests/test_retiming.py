@@ -228,6 +228,25 @@ def test_a_kink_on_a_default_grid_point_is_one_grid_point():
     assert float(done.stdout.split()[-1]) > 0
 
 
+def test_a_waypoint_a_few_millimetres_from_the_start_is_dropped():
+    """Bowl seed 1's carry began with an IK answer 3 mrad from the arm's start, then a
+    0.07 rad step: the shape-preserving cubic bent by |q''| = 1300 there, Toppra found no
+    solution on any grid, and the smoothstep fallback took 1822 s for the whole carry.
+    Within _MIN_STEP the two are one: Toppra's own grid, in under a second."""
+    q = np.array([[-0.6149, 0.5532, -0.6401, -2.6703, -0.6454, 4.1487, -1.5282],
+                  [-0.6155, 0.5548, -0.6398, -2.6703, -0.6449, 4.1517, -1.5292],
+                  [-0.6108, 0.5272, -0.649, -2.6567, -0.647, 4.0944, -1.5086]])
+    path = path_through(q)
+    np.testing.assert_array_equal(path.value(path.start_time()).ravel(), q[0])
+    np.testing.assert_array_equal(path.value(path.end_time()).ravel(), q[-1])
+    assert path.get_number_of_segments() == 1
+    r = retime(path, velocity_limits=V, acceleration_limits=retiming.tracking_acceleration_limits())
+    assert r.grid == "default" and r.optimal_duration < 1.0
+    # far apart, every waypoint is kept
+    spread = q[0] + np.outer([0, 1, 2], q[-1] - q[0]) + np.outer([0, 1, 0], [0.05] * 7)
+    assert path_through(spread).get_number_of_segments() == 2
+
+
 def test_close_grid_points_are_merged_keeping_both_ends():
     merge = retiming._merge_close
     np.testing.assert_array_equal(merge(np.array([0, 1e-12, 0.5, 1 - 1e-12, 1.0]), 1e-9),

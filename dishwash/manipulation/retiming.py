@@ -49,6 +49,11 @@ _JUMP_TOLERANCE = 1e-6  # relative jump of a derivative at a break that counts
 _GRID_RESOLUTION = 1e-9  # of the piece's length: grid points closer than this are one
 _KINK_OFFSET = 1e-6  # of the piece's length: the grid point just before a kink
 _STILL_TOLERANCE = 1e-12  # rad: a path (or piece) that moves less than this does not move
+# rad: waypoints closer than this are one. Next to 0.1 rad steps, a 4 mm one (the follow's
+# first IK answer beside the arm's measured start) bends the shape-preserving cubic by
+# |q''| = 1300 rad/rad^2: Toppra found no solution on any grid, and the smoothstep it fell
+# back to took 1822 s for bowl seed 1's 25 s carry
+_MIN_STEP = 0.005
 
 
 class RetimingError(ValueError):
@@ -105,20 +110,37 @@ def path_through(waypoints: np.ndarray) -> PiecewisePolynomial:
     joint moves monotonically, so the path stays in the box the two span and within the joint
     limits whenever the waypoints are (a C2 spline bulges out, by more than a radian for random
     waypoints). It still leaves the straight segments between waypoints. Two waypoints give the
-    straight line between them; consecutive duplicates are dropped; a single waypoint (or only
-    duplicates) gives a path of length zero over [0, 1], which `retime` holds still."""
+    straight line between them; of three or more, those within _MIN_STEP of the last one kept
+    are dropped (the ends are kept); a single waypoint (or only duplicates) gives a path of
+    length zero over [0, 1], which `retime` holds still."""
     q = np.array(waypoints, dtype=float, ndmin=2)
     if q.ndim != 2 or len(q) == 0 or not np.all(np.isfinite(q)):
         raise ValueError(f"waypoints must be a finite N x dof array (N >= 1), got shape "
                          f"{np.shape(waypoints)}")
-    steps = np.linalg.norm(np.diff(q, axis=0), axis=1)
-    q = q[np.concatenate([[True], steps > _STILL_TOLERANCE])]
+    q = _spaced(q, _MIN_STEP) if len(q) > 2 else q[np.concatenate(
+        [[True], np.linalg.norm(np.diff(q, axis=0), axis=1) > _STILL_TOLERANCE])]
     if len(q) == 1:
         return PiecewisePolynomial.FirstOrderHold([0.0, 1.0], np.column_stack([q[0], q[0]]))
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
     if len(q) == 2:
         return PiecewisePolynomial.CubicHermite(s, q.T, np.zeros_like(q.T))
     return PiecewisePolynomial.CubicShapePreserving(s, q.T, zero_end_point_derivatives=True)
+
+
+def _spaced(q: np.ndarray, min_step: float) -> np.ndarray:
+    """The waypoints without those closer than `min_step` (Euclidean) to the last one kept;
+    the first and the last are kept exactly (the last in place of the one before it if those
+    two are that close), unless the path does not move at all."""
+    kept = [q[0]]
+    for x in q[1:-1]:
+        if np.linalg.norm(x - kept[-1]) >= min_step:
+            kept.append(x)
+    if np.linalg.norm(q[-1] - kept[-1]) > _STILL_TOLERANCE or len(kept) > 1:
+        if len(kept) > 1 and np.linalg.norm(q[-1] - kept[-1]) < min_step:
+            kept[-1] = q[-1]
+        else:
+            kept.append(q[-1])
+    return np.asarray(kept)
 
 
 def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
