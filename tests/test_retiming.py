@@ -248,7 +248,7 @@ def test_a_waypoint_a_few_millimetres_from_the_start_is_dropped():
 
 
 def test_close_grid_points_are_merged_keeping_both_ends():
-    merge = retiming._merge_close
+    merge = retiming._thinned
     np.testing.assert_array_equal(merge(np.array([0, 1e-12, 0.5, 1 - 1e-12, 1.0]), 1e-9),
                                   [0, 0.5, 1.0])
     np.testing.assert_array_equal(merge(np.array([0.0, 1e-12, 1.0]), 1e-9), [0.0, 1.0])

@@ -117,30 +117,16 @@ def path_through(waypoints: np.ndarray) -> PiecewisePolynomial:
     if q.ndim != 2 or len(q) == 0 or not np.all(np.isfinite(q)):
         raise ValueError(f"waypoints must be a finite N x dof array (N >= 1), got shape "
                          f"{np.shape(waypoints)}")
-    q = _spaced(q, _MIN_STEP) if len(q) > 2 else q[np.concatenate(
-        [[True], np.linalg.norm(np.diff(q, axis=0), axis=1) > _STILL_TOLERANCE])]
+    q = q[np.concatenate([[True], np.linalg.norm(np.diff(q, axis=0), axis=1)
+                          > _STILL_TOLERANCE])]
+    if len(q) > 2:
+        q = _thinned(q, _MIN_STEP)
     if len(q) == 1:
         return PiecewisePolynomial.FirstOrderHold([0.0, 1.0], np.column_stack([q[0], q[0]]))
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
     if len(q) == 2:
         return PiecewisePolynomial.CubicHermite(s, q.T, np.zeros_like(q.T))
     return PiecewisePolynomial.CubicShapePreserving(s, q.T, zero_end_point_derivatives=True)
-
-
-def _spaced(q: np.ndarray, min_step: float) -> np.ndarray:
-    """The waypoints without those closer than `min_step` (Euclidean) to the last one kept;
-    the first and the last are kept exactly (the last in place of the one before it if those
-    two are that close), unless the path does not move at all."""
-    kept = [q[0]]
-    for x in q[1:-1]:
-        if np.linalg.norm(x - kept[-1]) >= min_step:
-            kept.append(x)
-    if np.linalg.norm(q[-1] - kept[-1]) > _STILL_TOLERANCE or len(kept) > 1:
-        if len(kept) > 1 and np.linalg.norm(q[-1] - kept[-1]) < min_step:
-            kept[-1] = q[-1]
-        else:
-            kept.append(q[-1])
-    return np.asarray(kept)
 
 
 def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
@@ -277,22 +263,26 @@ def _gridpoints(piece: Trajectory, grid: str) -> np.ndarray:
     # A break the grid already holds comes back from the kinks an ulp off: two grid points
     # that close give Toppra a zero-length step, and Drake aborts the process (a DEMAND in
     # PiecewiseTrajectory, not an exception).
-    return _merge_close(np.asarray(gridpoints, dtype=float),
-                        _GRID_RESOLUTION * (piece.end_time() - piece.start_time()))
+    return _thinned(np.asarray(gridpoints, dtype=float),
+                    _GRID_RESOLUTION * (piece.end_time() - piece.start_time()))
 
 
-def _merge_close(points: np.ndarray, tolerance: float) -> np.ndarray:
-    """Sorted points with each one within `tolerance` of the last kept dropped (the last
-    point is kept, in place of the one before it if those two are that close)."""
-    kept = [points[0]]
-    for x in points[1:-1]:
-        if x - kept[-1] > tolerance:
-            kept.append(x)
-    if len(kept) > 1 and points[-1] - kept[-1] <= tolerance:
-        kept[-1] = points[-1]
-    elif len(points) > 1:
-        kept.append(points[-1])
-    return np.asarray(kept)
+def _thinned(points: np.ndarray, tolerance: float) -> np.ndarray:
+    """The points in order (N, or N x dof: grid points or waypoints) without each one within
+    `tolerance` (Euclidean) of the last one kept; the first and the last are kept, the last
+    in place of the one before it if those two are that close."""
+    points = np.asarray(points, dtype=float)
+    flat = points.reshape(len(points), -1)
+    kept = [0]
+    for i in range(1, len(points) - 1):
+        if np.linalg.norm(flat[i] - flat[kept[-1]]) > tolerance:
+            kept.append(i)
+    if len(points) > 1:
+        if len(kept) > 1 and np.linalg.norm(flat[-1] - flat[kept[-1]]) <= tolerance:
+            kept[-1] = len(points) - 1
+        else:
+            kept.append(len(points) - 1)
+    return points[kept]
 
 
 def _solve(pieces: list[Trajectory], grid: str, v_max: np.ndarray,
