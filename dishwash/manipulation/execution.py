@@ -20,7 +20,6 @@ this system and the FrankaPdCommand is computed once per step.
 
 from __future__ import annotations
 
-import functools
 import logging
 import tempfile
 from dataclasses import dataclass, field, replace
@@ -144,7 +143,7 @@ def about_one_axis(poses: list[RigidTransform], scale: float = 1.0) -> list[Rigi
     would swing into the faucet beside it. `scale` multiplies the turns."""
     R0 = poses[0].rotation()
     vectors = _turns(poses)
-    axis = hinge_axis(poses)
+    axis = _principal(vectors)
     if axis is None:
         return list(poses)
     return [RigidTransform(R0.multiply(RotationMatrix(AngleAxis(scale * float(v @ axis), axis))),
@@ -164,7 +163,11 @@ def _turns(poses: list[RigidTransform]) -> np.ndarray:
 def hinge_axis(poses: list[RigidTransform]) -> np.ndarray | None:
     """The axis (in the first pose's frame) an object on a hinge turns about in `poses`:
     the principal direction of the turns' rotation vectors; None if it does not turn."""
-    vectors = _turns(poses)
+    return _principal(_turns(poses))
+
+
+def _principal(vectors: np.ndarray) -> np.ndarray | None:
+    """The principal direction of rotation vectors; None if they do not turn."""
     if len(vectors) < 2 or np.linalg.norm(vectors, axis=1).max() < 1e-6:
         return None
     return np.linalg.svd(vectors, full_matrices=False)[2][0]
@@ -206,7 +209,6 @@ def object_trajectory(primitive: dict, X_WO_now: RigidTransform, references_now:
     return out
 
 
-@functools.lru_cache(maxsize=4)
 def _part_tops(parts: tuple) -> np.ndarray:
     """(x_min, y_min, x_max, y_max, z_max) of each convex part."""
     out = []
