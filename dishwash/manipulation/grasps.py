@@ -207,22 +207,22 @@ def grasps_at(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, *, axes: i
     rest on it (SUPPORT_PRESS), if its contact stays within the pads (`Grasp.support`)."""
     query = MeshQuery(mesh)
     c, _ = query.closest(np.asarray(contact_O, float))
+    down_O = X_WO.rotation().inverse().multiply([0.0, 0.0, -1.0])
+    up = -down_O
+    if support is not None and float(np.max(mesh.vertices @ up)) - support < FLAT:
+        return flat_pinches(mesh, c, up, support, query)[:limit]
     pairs = query
     if not mesh.is_watertight:
         near = mesh.vertices[np.linalg.norm(mesh.vertices - c, axis=1) < LOCAL_HULL]
         if len(near) >= 4:
             pairs = MeshQuery(trimesh.convex.convex_hull(near))
-    down_O = X_WO.rotation().inverse().multiply([0.0, 0.0, -1.0])
     out = []
     seen = []
     # The line may miss a thin part at the surface point itself: probe around it too, and
     # higher up (the fingertips keep clear of what the object stands on).
-    up = -down_O
     probes = [c] + [c + 0.01 * d for d in _directions(14)] + [c + h * up for h in (0.01, 0.02)]
     lines = [(p, axis) for axis in _directions(axes) for p in probes
              if axis[np.argmax(np.abs(axis))] > 0]  # +axis and -axis cross at the same pair
-    if support is not None and float(np.max(mesh.vertices @ up)) - support < FLAT:
-        return flat_pinches(mesh, c, up, support, query)[:limit]
     for probe, line in lines:
         pair = antipodal_pair(pairs, probe, line)
         if pair is None:
@@ -278,13 +278,13 @@ def flat_pinches(mesh: trimesh.Trimesh, c: np.ndarray, up: np.ndarray, support: 
     axis = vt[1] - (vt[1] @ up) * up  # the narrow one of the two in-plane directions
     axis /= np.linalg.norm(axis)
     along = (flat - centre2) @ axis
-    width = float(np.percentile(along, 95) - np.percentile(along, 5))
+    lo, hi = np.percentile(along, [5, 95])
+    width = float(hi - lo)
     if not 1e-3 < width <= MAX_WIDTH:
         return []
     top = float(np.percentile(near @ up, 95))
-    centre = centre2 + float(np.mean(along[(along > np.percentile(along, 5))
-                                          & (along < np.percentile(along, 95))])) * axis
-    centre = centre - (centre @ up) * up + top * up
+    # centre2 lies in the plane through the origin square to up (flat has no part along it)
+    centre = centre2 + float(np.mean(along[(along > lo) & (along < hi)])) * axis + top * up
     fingers = _finger_points(approach_opening(width))
     out = []
     side = np.cross(axis, up)
