@@ -69,13 +69,11 @@ def _rotations_fitted(t: np.ndarray, poses: list[RigidTransform], symmetric: boo
         tau = t[near] - t[i]
         degree = min(2, len(near) - 1)
         if symmetric:
-            axes = R[near][:, :, 2]
-            fit = np.polynomial.polynomial.polyfit(tau, axes, degree)[0] if degree else axes[0]
+            fit = np.polynomial.polynomial.polyfit(tau, R[near][:, :, 2], degree)[0]
             out.append(_tilted(R[i], fit / np.linalg.norm(fit)))
         else:
             rotvecs = Rotation.from_matrix(R[i].T @ R[near]).as_rotvec()
-            fit = np.polynomial.polynomial.polyfit(tau, rotvecs, degree)[0] if degree \
-                else rotvecs[0]
+            fit = np.polynomial.polynomial.polyfit(tau, rotvecs, degree)[0]
             out.append(R[i] @ Rotation.from_rotvec(fit).as_matrix())
     return out
 

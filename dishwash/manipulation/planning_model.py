@@ -58,8 +58,9 @@ SELF_PADDING = 0.001
 #: distance dips by up to about 1 mm (EDGE_STEP), so a path planned with this margin is free
 #: at the model's padding at any resolution.
 PLANNING_MARGIN = 0.002
-#: Arm link pairs whose capsules always overlap (two joints apart).
+#: The hand's finger bodies.
 _FINGERS = ("fr3_leftfinger", "fr3_rightfinger")
+#: Arm link pairs whose capsules always overlap (two joints apart).
 _NEIGHBOUR_LINKS = tuple((f"fr3_link{i}", f"fr3_link{i + 2}") for i in range(6))
 _SERIAL = Parallelism(1)
 _RGBA = {"world": (0.6, 0.6, 0.65, 0.5), "hand": (0.9, 0.6, 0.2, 0.7)}
