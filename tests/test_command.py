@@ -290,6 +290,41 @@ def test_a_load_the_arm_does_not_know_is_taken_out(sag, carrying, left):
         np.testing.assert_allclose(measured[-1], q0 - left, atol=2e-3)
 
 
+#: Where cup seed 2's elbow swung into the faucet at stop 14: the arm at full stretch, the
+#: base joint's inertia 2.3 kg m^2.
+OUTSTRETCHED = np.array([-0.329, 0.995, 0.11, -1.67, 0.605, 0.874, 2.492])
+
+
+def test_the_load_offset_does_not_set_an_outstretched_arm_swinging():
+    """The real PD arm held still while carrying, nudged 0.02 rad on its base joint: the
+    nudge dies away. With a 0.4 s integral on every joint it grew into a 0.06 rad swing of
+    joints 1 and 3 (see LOAD_STABILITY)."""
+    builder = DiagramBuilder()
+    station = builder.AddSystem(make_sim_station(scenario=small("lab", cameras=1, width=32,
+                                                                height=24)))
+    command = builder.AddSystem(FrankaPdCommand(OUTSTRETCHED))
+    for port in ("fr3.position", "fr3.velocity", "hand.position", "hand.force_limit"):
+        builder.Connect(command.GetOutputPort(port), station.GetInputPort(port))
+    builder.Connect(station.GetOutputPort("fr3.position_measured"),
+                    command.GetInputPort("fr3.position_measured"))
+    log = LogVectorOutput(station.GetOutputPort("fr3.position_measured"), builder, 0.01)
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    plant = station.plant()
+    plant.SetPositions(plant.GetMyMutableContextFromRoot(context),
+                       plant.GetModelInstanceByName("fr3"), OUTSTRETCHED + [0.02, 0, 0, 0, 0, 0, 0])
+    still = PiecewisePolynomial.FirstOrderHold([0.0, 1.0], np.column_stack([OUTSTRETCHED] * 2))
+    command.GetInputPort("trajectory").FixValue(
+        command.GetMyMutableContextFromRoot(context),
+        TimedTrajectory(step=1, trajectory=still, carrying=True))
+    Simulator(diagram, context).AdvanceTo(7.0)
+    t, error = log.FindLog(context).sample_times(), log.FindLog(context).data().T - OUTSTRETCHED
+    assert np.abs(error[t < 1.0]).max() >= 0.019  # it was nudged
+    assert np.abs(error[t > 5.0]).max() < 0.005
+    assert (command.load_times(OUTSTRETCHED)[:3] > LOAD_TIME).all()
+    np.testing.assert_array_equal(command.load_times(Q_READY)[4:], LOAD_TIME)
+
+
 def test_the_load_offset_holds_while_the_motion_is_fast():
     """A carried move at 0.5 rad/s (above `LOAD_SPEED`): the offset learns nothing on the
     way (the lag of a fast motion is not a load) and takes the sag out once it has stopped."""

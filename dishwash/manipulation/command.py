@@ -29,7 +29,10 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 from dishwash.manipulation.messages import TimedTrajectory
 from dishwash.world.fr3 import (
     ACCELERATION_LIMIT,
+    FR3_JOINTS,
     JERK_LIMIT,
+    KQ,
+    KQD,
     Q_READY,
     joint_limits,
     make_control_plant,
@@ -44,6 +47,17 @@ PERIOD = 0.001
 #: rad is 10 Nm at the shoulder's 40 Nm/rad, about 1.5 kg at arm's length.
 LOAD_TIME = 0.4
 MAX_OFFSET = 0.25
+#: The integral closes a loop around the PD joint (inertia M, gains Kq, Dq): a single joint's
+#: error obeys M s^3 + Dq s^2 + (Kq + Dq/T) s + Kq/T = 0, stable only for a time constant
+#: T > M/Dq - Dq/Kq (Routh). At arm's length the base joint's M_11 is 2.3 kg m^2, and at
+#: 0.4 s a 0.02 rad nudge grew to a 0.06 rad swing of joints 1 and 3 while a cup was carried
+#: past the faucet (cup seed 2, stop 14), which the elbow then hit. The joints are coupled
+#: (1 and 3 turn about nearly the same axis when joint 2 is near 0), so M is each row's sum
+#: of |M_ij| at the measured configuration, and T is at least LOAD_STABILITY times the bound.
+#: On the linearized 7-joint loop at 400 random configurations, with up to 0.3 kg m^2 more
+#: for a held load: all stable, the slowest mode decaying at 0.22/s or faster (a factor 3 on
+#: the diagonal alone left 9 of 800 unstable).
+LOAD_STABILITY = 2.0
 #: rad: how near a joint limit the load offset may take the command
 LIMIT_MARGIN = 0.05
 #: rad/s: the load offset learns only while every joint's desired speed is below this (a
@@ -202,9 +216,10 @@ class FrankaPdCommand(LeafSystem):
     Polymetis' soft gains a bowl of water held at arm's length sags it centimetres below its
     command, into the sink it is carried over. While a trajectory is `carrying` and
     `fr3.position_measured` is connected, the desired positions are offset by the integral
-    of the gap between them and the measured ones (time constant `load_time`, each joint's
-    offset within `max_offset` rad), learnt while the motion is slow (`LOAD_SPEED`) and held
-    while it is fast: the sag of a steady load goes in about a second. Other
+    of the gap between them and the measured ones (each joint's time constant at least
+    `load_time`, longer where the arm's inertia needs it to stay stable: `load_times`; each
+    joint's offset within `max_offset` rad), learnt while the motion is slow (`LOAD_SPEED`)
+    and held while it is fast: the sag of a steady load goes in a few seconds. Other
     trajectories let the offset decay at the same rate (a push against the lever would wind
     it up, and the arm would lunge when the lever gave way). The offset is applied before
     the rate limits, so the stream stays within them; while a failure is held it is kept.
@@ -226,6 +241,11 @@ class FrankaPdCommand(LeafSystem):
             raise ValueError(f"FrankaPdCommand: load_time must be positive and max_offset "
                              f"at least 0, got {load_time}, {max_offset}")
         self._load_time, self._max_offset = load_time, max_offset
+        self._plant, fr3, _ = make_control_plant()
+        self._plant_context = self._plant.CreateDefaultContext()
+        self._fr3 = fr3
+        first = self._plant.GetJointByName(FR3_JOINTS[0], fr3).velocity_start()
+        self._arm_velocities = slice(first, first + 7)
         self._offset_lower = self._limits.lower + LIMIT_MARGIN
         self._offset_upper = self._limits.upper - LIMIT_MARGIN
         n = len(self._limits.lower)
@@ -248,6 +268,14 @@ class FrankaPdCommand(LeafSystem):
         self.DeclareVectorOutputPort("hand.position", 1, self._calc_opening, hand)
         self.DeclareVectorOutputPort("hand.force_limit", 1, self._calc_force, hand)
 
+    def load_times(self, q: np.ndarray) -> np.ndarray:
+        """Each joint's time constant (s) of the load offset at arm configuration q: at least
+        `load_time`, and LOAD_STABILITY times the bound that keeps the loop stable."""
+        self._plant.SetPositions(self._plant_context, self._fr3, q)
+        arm = self._arm_velocities
+        inertia = np.abs(self._plant.CalcMassMatrix(self._plant_context)[arm, arm]).sum(axis=1)
+        return np.maximum(self._load_time, LOAD_STABILITY * (inertia / KQD - KQD / KQ))
+
     def set_initial(self, context, q: np.ndarray) -> None:
         """Starts the command at rest at q (e.g. the measured position) in this context."""
         q = np.asarray(q, dtype=float)
@@ -267,9 +295,10 @@ class FrankaPdCommand(LeafSystem):
             discrete_state.set_value(self._hand, [message.opening, message.force])
             slow = np.max(np.abs(desired[0] - desired[1])) / PERIOD < LOAD_SPEED
             if message.carrying and slow and self._measured.HasValue(context):
-                gap = desired[1] - self._measured.Eval(context)  # where the arm should be now
-                offset = np.clip(offset + PERIOD / self._load_time * gap, -self._max_offset,
-                                 self._max_offset)
+                measured = self._measured.Eval(context)
+                gap = desired[1] - measured  # where the arm should be now
+                offset = np.clip(offset + PERIOD / self.load_times(measured) * gap,
+                                 -self._max_offset, self._max_offset)
             elif not message.carrying:  # nothing held (or pushed against: no windup)
                 offset = offset * (1.0 - PERIOD / self._load_time)
             discrete_state.set_value(self._offset, offset)
