@@ -14,6 +14,7 @@ from dishwash.vision.models import (
     convex_parts,
     convex_parts_near,
     cut_out,
+    grown,
     poisson_mesh,
     remove_outliers,
     write_model,
@@ -143,6 +144,35 @@ def test_a_fine_box_keeps_the_gap_the_whole_kitchen_fills():
     assert _inside_any(near, np.array([0.0, 0.036, 0.12]))
     assert _inside_any(near, np.array([0.0, -0.036, 0.12]))
     assert _inside_any(near, np.array([0.5, 0.0, -0.02]))  # and the counter
+
+
+def test_the_fine_parts_are_grown_and_the_rest_kept():
+    """Grown by 5 mm, a part holds every point within 0.93 of that of it and none beyond
+    5 mm; only the parts in the fine box are grown (the faucet, not the counter)."""
+    box = trimesh.creation.box((0.04, 0.04, 0.2))
+    part = grown(box, 0.005)
+    rng = np.random.default_rng(0)
+    surface, index = trimesh.sample.sample_surface(box, 500, seed=0)
+    outward = surface + box.face_normals[index] * rng.uniform(0.0, 0.93 * 0.005, (500, 1))
+    assert all(_inside_any([part], p) for p in outward)
+    assert not any(_inside_any([part], p) for p in surface + box.face_normals[index] * 0.0051)
+    assert grown(box, 0.0) is box
+    counter = trimesh.creation.box((1.0, 0.6, 0.04))
+    counter.apply_translation([0.0, 0.0, -0.02])
+    post = trimesh.creation.box((0.03, 0.03, 0.2))
+    post.apply_translation([0.0, 0.0, 0.1])
+    scene = trimesh.util.concatenate([counter, post])
+    coarse = Decomposition(threshold=0.1, max_parts=8, max_faces=2000, preprocess=30)
+    fine = Decomposition(threshold=0.04, max_parts=8, preprocess=60, resolution=1000)
+    boxes = [((-0.1, -0.1, 0.01), (0.1, 0.1, 0.3))]
+    plain = convex_parts_near(scene, boxes, coarse, fine)
+    thick = convex_parts_near(scene, boxes, coarse, fine, grow=0.005)
+    side = np.array([0.0, 0.015 + 0.004, 0.12])  # 4 mm beside the post's wall
+    assert not _inside_any(plain, side) and _inside_any(thick, side)
+    assert len(plain) == len(thick)
+    for a, b in zip(plain, thick, strict=True):  # outside the box: the very same parts
+        if not np.all(np.abs(a.vertices.mean(axis=0)) < [0.1, 0.1, 0.3]):
+            np.testing.assert_array_equal(a.vertices, b.vertices)
 
 
 def test_cut_out_removes_the_guessed_surface_where_an_object_was():

@@ -53,6 +53,12 @@ TRIM = 0.015  # m: environment mesh faces farther than this from its cloud are n
 SURVEY_FRAMES = 5  # camera frames fused into the environment model
 TSDF_VOXEL = 0.01  # m
 FINE_MARGIN = 0.1  # m round the fixtures where the kitchen is decomposed finely
+# m the faucet's parts (those in that box) are grown by. Seen from the front, its 22 mm column
+# comes out as a shell, cut back by the lever's keep-out: on cup seed 2 the true column and
+# spout stood up to 13 mm outside the reconstruction beside the lever and 21 mm at the back.
+# Planned 3 mm clear of it, the hand passed 0.2 mm from the true faucet reaching for the lever
+# (and so did link 7 carrying bowl seed 5); grown by 5 mm, 2.5 mm at least on both.
+FIXTURE_GROWTH = 0.005
 CLOSE_TIME = 1.2  # s for the fingers to close (or open) and settle
 GRASP_FORCE = 40.0  # N
 RETREAT = 0.08  # m back along the approach after letting go
@@ -517,7 +523,8 @@ class PolicyExecutor(LeafSystem):
                 for o in poses if o in FIXTURES and o not in IN_ENVIRONMENT and o in self._meshes])
             files = build_meshes(cloud, self._work, PLANNING_PARTS, trim=TRIM,
                                  fine_boxes=boxes,
-                                 keep_out=(fixture_points, FIXTURE_CLEARANCE))
+                                 keep_out=(fixture_points, FIXTURE_CLEARANCE),
+                                 fine_grow=FIXTURE_GROWTH)
             p = replace(p, survey=(), environment=(MeshBody("environment", tuple(
                 str(f) for f in files.parts), RigidTransform(), "world"),))
             p = p.logged(t, f"environment model from {len(cloud.cloud)} points: "

@@ -219,11 +219,12 @@ def trim_unsupported(mesh: trimesh.Trimesh, cloud: Cloud, distance: float) -> tr
 
 
 def convex_parts_near(mesh: trimesh.Trimesh, boxes, settings: Decomposition,
-                      fine: Decomposition) -> list[trimesh.Trimesh]:
+                      fine: Decomposition, grow: float = 0.0) -> list[trimesh.Trimesh]:
     """CoACD on the faces inside the (lower, upper) `boxes` at the `fine` settings and on
     the rest at `settings`. CoACD scales its mesh to a unit box, so its voxels and its
     concavity allowance grow with the kitchen: decomposed on its own, a box round the faucet
-    keeps 1.4 cm gaps (its column, the lever beside it) that the whole kitchen's would fill."""
+    keeps 1.4 cm gaps (its column, the lever beside it) that the whole kitchen's would fill.
+    The fine parts are `grown` by that much (m, `grown`)."""
     centres = mesh.triangles_center
     inside = np.zeros(len(centres), bool)
     for lower, upper in boxes:
@@ -231,8 +232,20 @@ def convex_parts_near(mesh: trimesh.Trimesh, boxes, settings: Decomposition,
     parts = []
     for faces, which in ((np.flatnonzero(inside), fine), (np.flatnonzero(~inside), settings)):
         if len(faces) >= 4:
-            parts += convex_parts(mesh.submesh([faces], append=True), which)
+            found = convex_parts(mesh.submesh([faces], append=True), which)
+            parts += [grown(part, grow) for part in found] if which is fine else found
     return parts
+
+
+def grown(part: trimesh.Trimesh, distance: float) -> trimesh.Trimesh:
+    """The convex part's Minkowski sum with a ball of radius `distance` (m), as the hull of
+    its vertices moved that far along each of an icosphere's 42 directions: every point
+    within 0.93 `distance` of the part is inside (the part itself for distance 0)."""
+    if distance <= 0:
+        return part
+    directions = trimesh.creation.icosphere(subdivisions=1).vertices
+    moved = (part.vertices[:, None, :] + distance * directions[None]).reshape(-1, 3)
+    return trimesh.convex.convex_hull(moved)
 
 
 def cut_out(mesh: trimesh.Trimesh, points: np.ndarray, distance: float) -> trimesh.Trimesh:
@@ -248,11 +261,13 @@ def cut_out(mesh: trimesh.Trimesh, points: np.ndarray, distance: float) -> trime
 
 def build_meshes(model: Model, out: Path,
                  environment_parts: Decomposition = ENVIRONMENT_PARTS,
-                 trim: float = 0.0, fine_boxes=(), keep_out=None) -> ModelFiles:
+                 trim: float = 0.0, fine_boxes=(), keep_out=None,
+                 fine_grow: float = 0.0) -> ModelFiles:
     """Poisson mesh, CoACD parts and the SDF of one model, written into `out`; for the
     environment, with `trim` > 0, the faces farther than that from its cloud removed
     first, so are those within `keep_out` = (points, distance) of the points, and the
-    faces in `fine_boxes` ((lower, upper) corners) are decomposed finely on their own."""
+    faces in `fine_boxes` ((lower, upper) corners) are decomposed finely on their own, their
+    parts grown by `fine_grow` (m)."""
     if model.static:
         mesh = poisson_mesh(model.cloud, depth=8, normal_radius=0.03,
                             camera_side=np.array([0.0, 0.0, 3.0]))
@@ -260,7 +275,8 @@ def build_meshes(model: Model, out: Path,
             mesh = trim_unsupported(mesh, model.cloud, trim)
         if keep_out is not None:
             mesh = cut_out(mesh, *keep_out)
-        parts = (convex_parts_near(mesh, fine_boxes, environment_parts, FIXTURE_PARTS)
+        parts = (convex_parts_near(mesh, fine_boxes, environment_parts, FIXTURE_PARTS,
+                                   fine_grow)
                  if len(fine_boxes) else convex_parts(mesh, environment_parts))
         return write_model(model.name, mesh, parts, out, static=True)
     mesh = poisson_mesh(model.cloud, depth=7, normal_radius=0.01)
