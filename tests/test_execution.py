@@ -23,6 +23,7 @@ from dishwash.manipulation.execution import (
 from dishwash.manipulation.grasps import grasps_at
 from dishwash.manipulation.messages import MeshBody, TimedTrajectory
 from dishwash.manipulation.motion import (
+    MAX_JUMP,
     IkPlan,
     _carried_free,
     _fill_in,
@@ -323,6 +324,43 @@ def test_a_carry_that_takes_the_held_object_through_the_kitchen_is_refused(box_s
         else:
             assert plan.failure is not None and "held object collides" in plan.failure
             assert plan.tried == len(proposals)
+
+
+def test_a_branch_change_rrt_cannot_join_gives_way_to_the_next_proposal(box_scene,
+                                                                         monkeypatch):
+    """Each proposal's carry swings the first joint by 1.2 rad (a branch change): the IK
+    joins it by RRT-Connect before taking the proposal, so a join that fails on the first
+    proposal (bowl seed 1, stop 14: the whole step failed) gives way to the second; the plan
+    then has no jump left for the path planner. When no join is found the follow fails."""
+    import dishwash.manipulation.motion as motion
+
+    root, cube, X_WO = box_scene
+    models = _Models(RigidTransform())
+    grasp = grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[0]
+    up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
+    poses = (KeyPose(0.0, up), KeyPose(1.0, up))
+    proposals = propose(list(poses), "z", tilt=False)
+    assert len(proposals) >= 2
+    a, b = Q_READY + np.eye(7)[0] * 0.6, Q_READY - np.eye(7)[0] * 0.6
+    monkeypatch.setattr(motion, "_follow_ik", lambda *args, **kw: (np.array([a, b]), ""))
+    real, calls = motion.rrt_connect, []
+
+    def first_fails(model, q_a, q_b, **kw):
+        calls.append(1)
+        return None if len(calls) == 1 else real(model, q_a, q_b, **kw)
+
+    held = MeshBody("cube", (str(root / "cube.obj"),), grasp.X_OG.inverse(), "hand")
+    follow = PlanRequest(step=2, kind="follow", q_start=a, bodies=(held,), poses=poses,
+                         grasps=(grasp,), label="carry")
+    monkeypatch.setattr(motion, "rrt_connect", first_fails)
+    plan = plan_ik(follow, proposals, models, np.random.default_rng(0))
+    assert plan.failure is None and plan.tried == 2 and len(calls) == 2
+    assert np.abs(np.diff(plan.q, axis=0)).max() <= MAX_JUMP
+    np.testing.assert_array_equal(plan.q[[0, -1]], [a, b])
+    assert plan_path(follow, plan, models, np.random.default_rng(0)).failure is None
+    monkeypatch.setattr(motion, "rrt_connect", lambda *args, **kw: None)
+    plan = plan_ik(follow, proposals, models, np.random.default_rng(0))
+    assert "no path joins" in plan.failure and plan.tried == len(proposals)
 
 
 def _tiny_policy(tmp_path) -> tuple[dict, object]:

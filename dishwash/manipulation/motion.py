@@ -6,7 +6,9 @@ the proposals in turn and, in each, the grasp candidates best first; a grasp is 
 if it also carries the object along the whole maintained contact that follows (checked on a
 few of its key poses, then along all of it as the follow solves it), so the robot does not
 pick up a bowl it then cannot rinse. A follow
-solves IK along the object's key poses in the hand. RrtConnectPlanner links the step's start
+solves IK along the object's key poses in the hand and joins the arm's branch changes by
+RRT-Connect with the object in the hand; a proposal whose carry collides or whose join fails
+gives way to the next. RrtConnectPlanner links the step's start
 configuration to the IK solutions by RRT-Connect where they are not already joined, and
 checks every segment at fine resolution. Either reports a motion planning failure when no
 proposal works.
@@ -306,11 +308,16 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
         if q is not None:
             q, air = _fill_in(models, model, poses, air, q, rng, axis)
             plan = IkPlan(request.step, q, grasp, tried=n + 1, air=air)
-            if _carried_free(request, plan, models, over_jumps=False):
-                return plan
-            # the object itself meets the kitchen on this proposal (cup seed 1: lowered
-            # under the stream, it crossed the sink's rim 1 mm off); the next may not
-            why = "the held object collides while it is carried"
+            if not _carried_free(request, plan, models, over_jumps=False):
+                # the object itself meets the kitchen on this proposal (cup seed 1: lowered
+                # under the stream, it crossed the sink's rim 1 mm off); the next may not
+                why = "the held object collides while it is carried"
+            elif (joined := _join_jumps(request, plan, models, rng)) is not None:
+                return joined
+            else:
+                # bowl seed 1 (stop 14): RRT-Connect found no way, bowl in hand, over one of
+                # the branch changes; joined after the choice, it failed the whole step
+                why = "no path joins the carried path where the arm changes branch"
         reasons.append(why)
     return IkPlan(request.step, failure="motion planning: no proposal carries the object "
                   f"({len(reasons)} tried; first: {reasons[0] if reasons else 'none'})",
@@ -416,12 +423,6 @@ def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) 
     model = models.get(_without_held(request.bodies) if request.kind == "follow"
                        else request.bodies, request.touching, opening,
                        plan.grasp if request.kind in ("reach", "follow") else _last_grasp(request))
-    if request.kind == "follow":
-        joined = _join_jumps(request, plan, models, rng)
-        if joined is None:
-            return JointPath(**message, failure="motion planning: no path joins the carried "
-                             f"path where the arm changes branch ({request.label})")
-        plan, q = joined, np.asarray(joined.q)
     # Until the hand is above its grasp, the object it will grasp is an obstacle like any
     # other: only the moves of a reach after its first (pre-grasp) pose may touch it.
     strict = models.get(request.bodies, (), opening) if request.kind == "reach" else model
