@@ -39,7 +39,7 @@ from dishwash.world.tasks import COLUMNS, TaskMonitor, task_for
 
 logger = logging.getLogger(__name__)
 
-TIME_LIMIT = 300.0  # s of simulated time (a bowl trial takes up to about 240)
+TIME_LIMIT = 300.0  # s of simulated time (a finished bowl trial took up to 248 at stop 15)
 CHECK_PERIOD = 0.5  # s between checks whether the executor is done
 
 

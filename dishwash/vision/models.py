@@ -224,7 +224,7 @@ def convex_parts_near(mesh: trimesh.Trimesh, boxes, settings: Decomposition,
     the rest at `settings`. CoACD scales its mesh to a unit box, so its voxels and its
     concavity allowance grow with the kitchen: decomposed on its own, a box round the faucet
     keeps 1.4 cm gaps (its column, the lever beside it) that the whole kitchen's would fill.
-    The fine parts are `grown` by that much (m, `grown`)."""
+    The fine parts are then grown by `grow` (m; see `grown`)."""
     centres = mesh.triangles_center
     inside = np.zeros(len(centres), bool)
     for lower, upper in boxes:
