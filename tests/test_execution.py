@@ -26,12 +26,18 @@ from dishwash.manipulation.motion import (
     MAX_JUMP,
     IkPlan,
     _carried_free,
+    _dense,
     _fill_in,
+    _follow_ik,
     _Models,
+    _swing,
+    in_water_turn,
     plan_ik,
     plan_path,
+    upright_turn,
 )
 from dishwash.manipulation.perception import SceneObservation
+from dishwash.manipulation.planning import solve_ik
 from dishwash.manipulation.proposals import KeyPose, propose
 from dishwash.world.fr3 import Q_READY
 
@@ -201,6 +207,59 @@ def test_ik_reaches_a_grasp_and_reports_an_unreachable_one(box_scene):
     plan = plan_ik(bad, propose(list(poses), "none"), models, rng)
     assert plan.q is None and plan.failure.startswith("motion planning")
     assert plan_path(bad, plan, models, rng).failure == plan.failure
+
+
+def test_in_the_water_a_bowl_keeps_its_turn_and_the_stream_goes_round_its_wall():
+    """A bowl held by its rim, tipped 20 degrees, the tip going 1.1 times round (the
+    demonstration's rinse sweep: the stream on the inner wall, the wall going round under
+    it), with a spurious turn about its axis in the poses (a symmetric bowl's tracked turn
+    means nothing). Turned freely, the IK turns the bowl back under the hand and the stream
+    covers only about 350 degrees of its wall here; in the water the bowl keeps its turn (within
+    WET_TURN) and the stream goes round all of it, as in the demonstration."""
+    models = _Models(RigidTransform())
+    model = models.get((), (), 0.0)
+    X_OG = RigidTransform(RotationMatrix.MakeZRotation(np.pi).multiply(
+        RotationMatrix.MakeXRotation(np.pi)), [-0.08, 0.0, 0.07])  # the tcp down the rim
+    stream, tip, wall = np.array([0.55, 0.0]), np.radians(20.0), (0.06, 0.04)
+    keys = []
+    for k, phi in enumerate(np.linspace(0.0, 2 * np.pi * 1.1, 30)):
+        p_O = np.array([wall[0] * np.cos(phi), wall[0] * np.sin(phi), wall[1]])
+        axis = [-np.sin(tip) * np.cos(phi), -np.sin(tip) * np.sin(phi), np.cos(tip)]
+        R = _swing(axis).multiply(RotationMatrix.MakeZRotation(0.25 * np.sin(3 * phi)))
+        p_W = R.multiply(p_O)
+        keys.append(KeyPose(float(k), RigidTransform(R, [*(stream - p_W[:2]), 0.4 - p_W[2]]),
+                            ("water",)))
+    poses, _, wet = _dense(keys, X_OG)
+    assert all(wet)
+    X_GO = X_OG.inverse()
+    free_axis = (X_GO.translation(), X_GO.rotation().col(2))
+    rng = np.random.default_rng(0)
+    q0 = solve_ik(model, poses[0], [0.0, -0.4, 0.0, -2.0, 0.0, 1.6, 0.8], rng=rng,
+                  min_distance=0.0).q
+
+    def swept(q) -> float:
+        """Degrees of the bowl's wall the stream's axis passes over (round its axis)."""
+        azimuth = []
+        for qi in q:
+            s_O = model.X_WG(qi).multiply(X_GO).inverse().multiply([*stream, 0.5])
+            azimuth.append(np.arctan2(s_O[1], s_O[0]))
+        return float(np.degrees(np.ptp(np.unwrap(azimuth))))
+
+    q, why, reached = _follow_ik(models, model, poses, q0, rng, free_axis=free_axis, wet=wet,
+                                 X_OG=X_OG)
+    assert why == "" and len(reached) == len(poses)
+    assert swept(q) > 380.0  # 396 demonstrated
+    turns = np.unwrap([upright_turn(model.X_WG(qi).multiply(X_GO).rotation()) for qi in q])
+    assert np.ptp(turns) < 2 * np.radians(15.0) + 0.05
+    # the poses it aimed at are the demonstration's, only turned about the bowl's axis
+    for X, X_demo in zip(reached, poses, strict=True):
+        a, b = (Y.multiply(X_GO) for Y in (X, X_demo))
+        assert np.linalg.norm(a.translation() - b.translation()) < 0.006
+        assert a.rotation().col(2).dot(b.rotation().col(2)) > np.cos(0.05)
+    same = in_water_turn(keys[3].X_WO, 0.4)
+    assert np.isclose(upright_turn(same.rotation()), 0.4)
+    np.testing.assert_allclose(same.rotation().col(2), keys[3].X_WO.rotation().col(2),
+                               atol=1e-12)
 
 
 def test_a_carried_step_whose_segment_collides_is_split(tmp_path):

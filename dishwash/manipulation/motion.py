@@ -21,8 +21,9 @@ from collections import Counter
 from dataclasses import dataclass, replace
 
 import numpy as np
+from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.common.value import AbstractValue
-from pydrake.math import RigidTransform
+from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import LeafSystem
 
 from dishwash.learning.waypoints import interpolate
@@ -46,6 +47,10 @@ PADDING = 0.003  # m kept between the robot and the reconstructed kitchen
 # checked at PADDING wherever the dish is in the air (`_carried_free`).
 FINGERS_ON_SUPPORT = -(SUPPORT_PRESS + 0.006)
 KINEMATIC_RETRIES = 4  # more random seeds for a single pose whose first answer collides
+# rad a held bowl may turn about its axis, in the water, from the turn it entered with: the
+# demonstration's sweep runs 1.1 times round its wall (396 degrees), so a turn kept within
+# this leaves the stream going round all of it (`_follow_ik`)
+WET_TURN = np.radians(15.0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,6 +67,7 @@ class IkPlan:
     # for a reach: the carry it checked, (variant, q): the proposal's (tilt, scale, drop)
     # and the configurations along its dense poses, for the follow to start from
     carry: tuple = ()
+    kept_turn: bool = False  # a follow's held bowl kept its turn in the water (`_follow_ik`)
 
 
 class _Models:
@@ -213,9 +219,13 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                 # then the whole way, as the follow will solve it: from the grasp, each
                 # pose seeded from the last (a few separate poses can each be reachable
                 # while no one arm motion passes through them all)
-                dense, _ = _dense(proposal.poses, X_OG)
-                q_carry, why = _follow_ik(models, carry, _sliding(dense, X_WG, grasp.push),
-                                          r.q[-1], rng, free_axis=axis)
+                dense, _, wet = _dense(proposal.poses, X_OG)
+                dense = _sliding(dense, X_WG, grasp.push)
+                q_carry, why, _ = _follow_ik(models, carry, dense, r.q[-1], rng,
+                                             free_axis=axis, wet=wet, X_OG=X_OG)
+                if why and axis is not None and any(wet):  # as the follow falls back
+                    q_carry, why, _ = _follow_ik(models, carry, dense, r.q[-1], rng,
+                                                 free_axis=axis)
                 if why:
                     reasons.append(f"carrying: {why}")
                     continue
@@ -245,8 +255,9 @@ def _sliding(tcp_poses: list, X_start: RigidTransform, push: bool) -> list:
 def _dense(key_poses, X_OG: RigidTransform, step: float = 0.03, turn: float = 0.15):
     """The tcp poses along the object's key poses, with poses interpolated between them so
     that no two follow each other more than `step` m or `turn` rad apart (IK seeded from
-    the last answer then stays on one branch), and which of them are in the air."""
-    out, air = [], []
+    the last answer then stays on one branch), which of them are in the air and which in
+    the water."""
+    out, air, wet = [], [], []
     for k, (a, b) in enumerate(zip(key_poses[:-1], key_poses[1:], strict=True)):
         d = np.linalg.norm(b.X_WO.translation() - a.X_WO.translation())
         angle = a.X_WO.rotation().InvertAndCompose(b.X_WO.rotation()).ToAngleAxis().angle()
@@ -255,39 +266,82 @@ def _dense(key_poses, X_OG: RigidTransform, step: float = 0.03, turn: float = 0.
             out.append(interpolate(a.X_WO, b.X_WO, i / n).multiply(X_OG))
             air.append("environment" not in a.touching or (i > 0 and "environment" not in
                                                            b.touching))
+            wet.append("water" in a.touching and (i == 0 or "water" in b.touching))
         if k == len(key_poses) - 2:
             out.append(b.X_WO.multiply(X_OG))
             air.append("environment" not in b.touching)
+            wet.append("water" in b.touching)
     if len(key_poses) == 1:
-        out, air = [key_poses[0].X_WO.multiply(X_OG)], ["environment" not in
-                                                        key_poses[0].touching]
-    return out, air
+        out = [key_poses[0].X_WO.multiply(X_OG)]
+        air, wet = ["environment" not in key_poses[0].touching], ["water" in
+                                                                  key_poses[0].touching]
+    return out, air, wet
+
+
+def _swing(a: np.ndarray) -> RotationMatrix:
+    """The least rotation that takes the world's z axis to the direction `a`."""
+    a = np.asarray(a, float) / np.linalg.norm(a)
+    c = np.cross([0.0, 0.0, 1.0], a)
+    s = float(np.linalg.norm(c))
+    if s < 1e-9:
+        return RotationMatrix() if a[2] > 0 else RotationMatrix.MakeXRotation(np.pi)
+    return RotationMatrix(AngleAxis(float(np.arctan2(s, a[2])), c / s))
+
+
+def upright_turn(R_WO: RotationMatrix) -> float:
+    """psi with R_WO = _swing(R_WO's z axis) Rz(psi): how far the object is turned about its
+    own axis, measured as if it were tipped back upright the shortest way."""
+    M = _swing(R_WO.col(2)).inverse().multiply(R_WO).matrix()
+    return float(np.arctan2(M[1, 0], M[0, 0]))
+
+
+def in_water_turn(X_WO: RigidTransform, psi: float) -> RigidTransform:
+    """X_WO with its turn about its own axis set to `psi` (`upright_turn`), its axis and
+    origin kept: the demonstration tips the dish about horizontal axes only, so that the
+    stream runs round its wall as the tip goes round."""
+    return RigidTransform(_swing(X_WO.rotation().col(2)).multiply(
+        RotationMatrix.MakeZRotation(psi)), X_WO.translation())
 
 
 def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None,
-               free_axis=None) -> tuple:
+               free_axis=None, wet=None, X_OG: RigidTransform | None = None) -> tuple:
     """IK along the dense tcp poses, each seeded from the last answer; where that fails or
     jumps, from `seeds[i]` if given (the reach's answer for the same pose), then a
     multi-start at that pose (the arm changes branch there, and the path planner joins the
     two by RRT-Connect with the object in the hand). With `free_axis`, each pose may turn
-    about it (`solve_ik`), the turn chosen near the last answer. Returns (q, reason)."""
-    out, previous = [], np.asarray(q_start)
-    kw = dict(min_distance=0.0, free_axis=free_axis)
+    about it (`solve_ik`), the turn chosen near the last answer; except in the water
+    (`wet[i]`, the grasp being `X_OG` in the object frame): there the dish keeps, within
+    WET_TURN, the turn about its axis it entered the water with (`in_water_turn`). Turned
+    freely, the bowl turns under the hand as the arm keeps still, and the stream stays on
+    part of its wall (the bowl is symmetric, its dirt is not). Returns (q, reason, the tcp
+    poses reached)."""
+    out, reached, previous = [], [], np.asarray(q_start)
+    psi = None
 
     def off_branch(r) -> bool:
         return not r.success or np.max(np.abs(r.q[0] - previous)) > MAX_JUMP
 
     for i, X in enumerate(poses):
+        turn = None
+        if free_axis is not None and wet is not None and wet[i]:
+            X_GO = X_OG.inverse()
+            if psi is None:  # entering the water: as the arm holds the dish now
+                psi = upright_turn(model.X_WG(previous).multiply(X_GO).rotation())
+            X, turn = in_water_turn(X.multiply(X_GO), psi).multiply(X_OG), WET_TURN
+        else:
+            psi = None
+        kw = dict(min_distance=0.0, free_axis=free_axis, turn_tolerance=turn)
         r = _solve_path(models, model, [X], previous, rng, starts=1, **kw)
         if seeds is not None and off_branch(r):
             r = _solve_path(models, model, [X], seeds[i], rng, starts=1, **kw)
         if off_branch(r):
             r = _solve_path(models, model, [X], previous, rng, starts=4, **kw)
         if not r.success:
-            return None, f"{r.reason.split(': ', 1)[-1]} at key pose {i}"
+            return None, f"{r.reason.split(': ', 1)[-1]} at key pose {i}", []
         out.append(np.asarray(r.q[0]))
+        reached.append(X if free_axis is None else model.X_WG(out[-1]))
         previous = out[-1]
-    return np.asarray(out), ""
+    return np.asarray(out), "", reached
 
 
 def _plan_follow(request, proposals, models, rng) -> IkPlan:
@@ -297,28 +351,42 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
     checked, q_checked = request.carry or (None, None)
     # the one the reach checked first, from the configurations it found
     proposals = sorted(proposals[:MAX_TRIES], key=lambda p: p.variant != checked)
-    for n, proposal in enumerate(proposals):
-        X_OG = proposal.grip().multiply(grasp.X_OG)
-        poses, air = _dense(proposal.poses, X_OG)
-        poses = _sliding(poses, poses[0], grasp.push)
-        seeds = q_checked if (proposal.variant == checked and q_checked is not None
-                              and len(q_checked) == len(poses)) else None
-        axis = _free_axis(request, grasp)
-        q, why = _follow_ik(models, model, poses, request.q_start, rng, seeds, axis)
-        if q is not None:
-            q, air = _fill_in(models, model, poses, air, q, rng, axis)
-            plan = IkPlan(request.step, q, grasp, tried=n + 1, air=air)
-            if not _carried_free(request, plan, models, over_jumps=False):
-                # the object itself meets the kitchen on this proposal (cup seed 1: lowered
-                # under the stream, it crossed the sink's rim 1 mm off); the next may not
-                why = "the held object collides while it is carried"
-            elif (joined := _join_jumps(request, plan, models, rng)) is not None:
-                return joined
-            else:
-                # bowl seed 1 (stop 14): RRT-Connect found no way, bowl in hand, over one of
-                # the branch changes; joined after the choice, it failed the whole step
-                why = "no path joins the carried path where the arm changes branch"
-        reasons.append(why)
+    axis = _free_axis(request, grasp)
+    # A bowl keeps its turn in the water where some proposal lets it (`_follow_ik`); where
+    # none does, it turns freely: the stream may then miss part of its wall, but it is rinsed.
+    wet_seen = False
+    for keep_turn in (True, False) if axis is not None else (False,):
+        if not keep_turn and not wet_seen:
+            break  # nothing in the water: the first pass was the free one
+        for proposal in proposals:
+            X_OG = proposal.grip().multiply(grasp.X_OG)
+            poses, air, wet = _dense(proposal.poses, X_OG)
+            wet_seen |= any(wet)
+            poses = _sliding(poses, poses[0], grasp.push)
+            seeds = q_checked if (proposal.variant == checked and q_checked is not None
+                                  and len(q_checked) == len(poses)) else None
+            q, why, reached = _follow_ik(models, model, poses, request.q_start, rng, seeds,
+                                         axis, wet if keep_turn else None, X_OG)
+            if q is not None:
+                # between the poses reached (turned about the free axis as the IK chose)
+                q, air = _fill_in(models, model, reached, air, q, rng)
+                plan = IkPlan(request.step, q, grasp, tried=len(reasons) + 1, air=air,
+                              kept_turn=keep_turn and any(wet))
+                if not _carried_free(request, plan, models, over_jumps=False):
+                    # the object itself meets the kitchen on this proposal (cup seed 1:
+                    # lowered under the stream, it crossed the sink's rim 1 mm off); the
+                    # next may not
+                    why = "the held object collides while it is carried"
+                elif (joined := _join_jumps(request, plan, models, rng)) is not None:
+                    logger.info("follow: proposal %s taken (%d tried), turn in the water %s",
+                                proposal.variant, plan.tried,
+                                "kept" if plan.kept_turn else "free")
+                    return joined
+                else:
+                    # bowl seed 1 (stop 14): RRT-Connect found no way, bowl in hand, over one
+                    # of the branch changes; joined after the choice, it failed the whole step
+                    why = "no path joins the carried path where the arm changes branch"
+            reasons.append(why)
     return IkPlan(request.step, failure="motion planning: no proposal carries the object "
                   f"({len(reasons)} tried; first: {reasons[0] if reasons else 'none'})",
                   tried=len(reasons))

@@ -87,7 +87,8 @@ class _IkProblem:
 
     def __init__(self, model: PlanningModel, X_WG: RigidTransform, q_nominal: np.ndarray,
                  position_tolerance: float, angle_tolerance: float,
-                 min_distance: float | None, free_axis: tuple | None = None):
+                 min_distance: float | None, free_axis: tuple | None = None,
+                 turn_tolerance: float | None = None):
         plant = model.plant
         self.model = model
         self._context = model.diagram.CreateDefaultContext()
@@ -106,6 +107,9 @@ class _IkProblem:
         else:
             ik.AddAngleBetweenVectorsConstraint(world, a_W, model.tcp, a_G, 0.0,
                                                 angle_tolerance)
+            if turn_tolerance is not None:  # and turned about it by that much at most
+                ik.AddOrientationConstraint(world, X_WG.rotation(), model.tcp,
+                                            RotationMatrix(), turn_tolerance)
         if min_distance is not None:
             ik.AddMinimumDistanceLowerBoundConstraint(min_distance)
         self._q = ik.q()
@@ -116,7 +120,7 @@ class _IkProblem:
         # lighter) chooses among the arm's redundant solutions the one nearest q_nominal
         # (with a free axis: also the turn about it).
         ik.AddPositionCost(world, p_W, model.tcp, p_G, _POSITION_WEIGHT * np.eye(3))
-        if free_axis is None:
+        if free_axis is None or turn_tolerance is not None:
             ik.AddOrientationCost(world, X_WG.rotation(), model.tcp, RotationMatrix(),
                                   _ORIENTATION_WEIGHT)
         else:
@@ -150,13 +154,17 @@ def pose_error_about(X_WG: RigidTransform, X_WG_desired: RigidTransform,
 
 
 def _check(model: PlanningModel, q: np.ndarray, X_WG: RigidTransform, position_tolerance: float,
-           angle_tolerance: float, min_distance: float, free_axis: tuple | None = None) -> str:
-    """'' if q reaches X_WG within the tolerances (about the free axis, if any), is
-    collision-free (the checker) and clear by min_distance (every pair the model checks),
-    else the reason."""
+           angle_tolerance: float, min_distance: float, free_axis: tuple | None = None,
+           turn_tolerance: float | None = None) -> str:
+    """'' if q reaches X_WG within the tolerances (about the free axis, if any, turned by at
+    most `turn_tolerance` if given), is collision-free (the checker) and clear by
+    min_distance (every pair the model checks), else the reason."""
     dp, angle = pose_error_about(model.X_WG(q), X_WG, free_axis)
     if dp > position_tolerance + _VERIFY_SLACK or angle > angle_tolerance + _VERIFY_SLACK:
         return f"pose error {1e3 * dp:.1f} mm, {np.degrees(angle):.1f} deg"
+    if turn_tolerance is not None and pose_error(model.X_WG(q), X_WG)[1] > (
+            turn_tolerance + _VERIFY_SLACK):
+        return f"turned {np.degrees(pose_error(model.X_WG(q), X_WG)[1]):.1f} deg"
     if not model.config_free(q) or model.clearance(q, 2 * min_distance) < min_distance:
         return "in collision"
     return ""
@@ -165,7 +173,8 @@ def _check(model: PlanningModel, q: np.ndarray, X_WG: RigidTransform, position_t
 def solve_ik(model: PlanningModel, X_WG: RigidTransform, q_seed, *,
              position_tolerance: float = 0.004, angle_tolerance: float = 0.04,
              min_distance: float = 0.005, starts: int = 8,
-             free_axis: tuple | None = None, rng: np.random.Generator) -> IkResult:
+             free_axis: tuple | None = None, turn_tolerance: float | None = None,
+             rng: np.random.Generator) -> IkResult:
     """An arm configuration that puts the hand's tcp frame at X_WG (world), near `q_seed`.
 
     Drake `InverseKinematics` on the model's plant: the tcp within `position_tolerance` (m) of
@@ -188,7 +197,8 @@ def solve_ik(model: PlanningModel, X_WG: RigidTransform, q_seed, *,
     `free_axis`, (p_G, a_G): a line in the tcp frame (a point, a unit direction) about which
     the tcp may turn: the answer puts that line where X_WG puts it, at any angle about it
     (a held bowl, symmetric about its axis, is the same bowl turned about it), the angle
-    chosen near q_seed by the joint cost.
+    chosen near q_seed by the joint cost. With `turn_tolerance` (rad) as well, the turn is
+    at most that far from X_WG's and as near it as the rest allows (an orientation cost).
 
     Reasons on failure: "beyond reach" (farther from the shoulder than the arm reaches; no
     solve is tried), "in collision" (the pose is reachable, but only in collision),
@@ -212,7 +222,7 @@ def solve_ik(model: PlanningModel, X_WG: RigidTransform, q_seed, *,
         return IkResult(None, False, f"beyond reach ({distance:.2f} m > {model.reach:.2f} m)")
     bound = max(min_distance, model.padding + PLANNING_MARGIN) + _SOLVER_SLACK
     problem = _IkProblem(model, X_WG, q_seed, position_tolerance, angle_tolerance, bound,
-                         free_axis)
+                         free_axis, turn_tolerance)
     attempts, reasons = 0, []
     for guess in guesses:
         attempts += 1
@@ -220,7 +230,7 @@ def solve_ik(model: PlanningModel, X_WG: RigidTransform, q_seed, *,
         if q is None:
             continue
         reason = _check(model, q, X_WG, position_tolerance, angle_tolerance, min_distance,
-                        free_axis)
+                        free_axis, turn_tolerance)
         if not reason:
             logger.debug("IK solved in %d attempts, %.0f ms", attempts,
                          1e3 * (time.perf_counter() - start))
@@ -228,7 +238,7 @@ def solve_ik(model: PlanningModel, X_WG: RigidTransform, q_seed, *,
         reasons.append(reason)
     # Nothing passed: tell "only in collision" from "out of the arm's workspace".
     free = _IkProblem(model, X_WG, q_seed, position_tolerance, angle_tolerance, None,
-                      free_axis)
+                      free_axis, turn_tolerance)
     reachable = False
     for guess in guesses:
         attempts += 1
@@ -245,10 +255,12 @@ def solve_ik(model: PlanningModel, X_WG: RigidTransform, q_seed, *,
 def solve_ik_path(model: PlanningModel, X_WG_list: Sequence[RigidTransform], q_seed, *,
                   position_tolerance: float = 0.004, angle_tolerance: float = 0.04,
                   min_distance: float = 0.005, starts: int = 8, max_jump: float = 0.5,
-                  free_axis: tuple | None = None, rng: np.random.Generator) -> IkPathResult:
+                  free_axis: tuple | None = None, turn_tolerance: float | None = None,
+                  rng: np.random.Generator) -> IkPathResult:
     """Arm configurations (N, 7) for a sequence of N tcp poses: the first pose as `solve_ik`
     (q_seed, then multi-start), every later one seeded from (and kept near) the previous
-    solution only, so the path is continuous (`free_axis` as in `solve_ik`). A solution
+    solution only, so the path is continuous (`free_axis`, `turn_tolerance` as in
+    `solve_ik`). A solution
     that moves any joint more than `max_jump` rad from the previous one is rejected. Fails
     at the first pose that has no solution (`failed_index`)."""
     q_seed = _arm_vector(q_seed, "solve_ik_path: q_seed")
@@ -256,7 +268,8 @@ def solve_ik_path(model: PlanningModel, X_WG_list: Sequence[RigidTransform], q_s
     if not poses:
         raise ValueError("solve_ik_path: no poses")
     kwargs = dict(position_tolerance=position_tolerance, angle_tolerance=angle_tolerance,
-                  min_distance=min_distance, free_axis=free_axis, rng=rng)
+                  min_distance=min_distance, free_axis=free_axis,
+                  turn_tolerance=turn_tolerance, rng=rng)
     path, attempts, previous = [], 0, q_seed
     for i, X_WG in enumerate(poses):
         result = solve_ik(model, X_WG, previous, starts=starts if i == 0 else 1, **kwargs)
