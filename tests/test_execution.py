@@ -401,7 +401,8 @@ def test_a_branch_change_rrt_cannot_join_gives_way_to_the_next_proposal(box_scen
     proposals = propose(list(poses), "z", tilt=False)
     assert len(proposals) >= 2
     a, b = Q_READY + np.eye(7)[0] * 0.6, Q_READY - np.eye(7)[0] * 0.6
-    monkeypatch.setattr(motion, "_follow_ik", lambda *args, **kw: (np.array([a, b]), ""))
+    monkeypatch.setattr(motion, "_follow_ik", lambda models, model, *args, **kw: (
+        np.array([a, b]), "", [model.X_WG(a), model.X_WG(b)]))
     real, calls = motion.rrt_connect, []
 
     def first_fails(model, q_a, q_b, **kw):

@@ -356,7 +356,7 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
     # none does, it turns freely: the stream may then miss part of its wall, but it is rinsed.
     wet_seen = False
     for keep_turn in (True, False) if axis is not None else (False,):
-        if not keep_turn and not wet_seen:
+        if axis is not None and not keep_turn and not wet_seen:
             break  # nothing in the water: the first pass was the free one
         for proposal in proposals:
             X_OG = proposal.grip().multiply(grasp.X_OG)
