@@ -358,6 +358,9 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
     for keep_turn in (True, False) if axis is not None else (False,):
         if axis is not None and not keep_turn and not wet_seen:
             break  # nothing in the water: the first pass was the free one
+        if axis is not None and not keep_turn:
+            logger.info("follow: no proposal lets the bowl keep its turn in the water (%d "
+                        "tried; first: %s); its turn is free", len(reasons), reasons[0])
         for proposal in proposals:
             X_OG = proposal.grip().multiply(grasp.X_OG)
             poses, air, wet = _dense(proposal.poses, X_OG)
