@@ -354,17 +354,15 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
     axis = _free_axis(request, grasp)
     # A bowl keeps its turn in the water where some proposal lets it (`_follow_ik`); where
     # none does, it turns freely: the stream may then miss part of its wall, but it is rinsed.
-    wet_seen = False
-    for keep_turn in (True, False) if axis is not None else (False,):
-        if axis is not None and not keep_turn and not wet_seen:
-            break  # nothing in the water: the first pass was the free one
-        if axis is not None and not keep_turn:
+    in_water = axis is not None and any("water" in k.touching for p in proposals
+                                        for k in p.poses)
+    for keep_turn in (True, False) if in_water else (False,):
+        if in_water and not keep_turn:
             logger.info("follow: no proposal lets the bowl keep its turn in the water (%d "
                         "tried; first: %s); its turn is free", len(reasons), reasons[0])
         for proposal in proposals:
             X_OG = proposal.grip().multiply(grasp.X_OG)
             poses, air, wet = _dense(proposal.poses, X_OG)
-            wet_seen |= any(wet)
             poses = _sliding(poses, poses[0], grasp.push)
             seeds = q_checked if (proposal.variant == checked and q_checked is not None
                                   and len(q_checked) == len(poses)) else None
@@ -396,35 +394,35 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
 
 
 def _fill_in(models: _Models, model, poses: list, air: list, q: np.ndarray, rng,
-             free_axis=None, depth: int = FILL_DEPTH) -> tuple[np.ndarray, tuple]:
+             depth: int = FILL_DEPTH) -> tuple[np.ndarray, tuple]:
     """The follow's configurations with the tcp pose halfway between two added wherever the
     straight joint segment between their answers collides: each answer is clear, the way
     between them need not be (the path planner's fine check refused the home bowl's carry
-    there). The halfway pose is solved from the step's start, and each half is split again,
-    `depth` times at most; a step still colliding then is left for the fine check to refuse.
-    Steps that are clear are not touched. Returns (q, air)."""
+    there). `poses` are the tcp poses the answers reach, so the halfway pose between two of
+    them is a whole pose, turned as they are. It is solved from the step's start, and each
+    half is split again, `depth` times at most; a step still colliding then is left for the
+    fine check to refuse. Steps that are clear are not touched. Returns (q, air)."""
     out_q, out_air = [np.asarray(q[0])], [air[0]]
     for k in range(1, len(q)):
         steps = _split(models, model, poses[k - 1], poses[k], np.asarray(q[k - 1]),
-                       np.asarray(q[k]), air[k - 1] and air[k], rng, free_axis, depth)
+                       np.asarray(q[k]), air[k - 1] and air[k], rng, depth)
         out_q += [c for c, _ in steps[:-1]] + [np.asarray(q[k])]
         out_air += [a for _, a in steps[:-1]] + [air[k]]
     return np.asarray(out_q), tuple(out_air)
 
 
-def _split(models: _Models, model, X_a, X_b, q_a, q_b, air: bool, rng, free_axis,
+def _split(models: _Models, model, X_a, X_b, q_a, q_b, air: bool, rng,
            depth: int) -> list[tuple[np.ndarray, bool]]:
     """[(q, in the air)] from q_a (excluded) to q_b (included), split as `_fill_in` says."""
     if depth == 0 or model.path_free(np.array([q_a, q_b])):
         return [(q_b, air)]
     X_m = interpolate(X_a, X_b, 0.5)
-    r = _solve_path(models, model, [X_m], q_a, rng, starts=1, min_distance=0.0,
-                    free_axis=free_axis)
+    r = _solve_path(models, model, [X_m], q_a, rng, starts=1, min_distance=0.0)
     if not r.success or np.max(np.abs(r.q[0] - q_a)) > np.max(np.abs(q_b - q_a)):
         return [(q_b, air)]  # no answer between the two on this branch
     q_m = np.asarray(r.q[0])
-    return (_split(models, model, X_a, X_m, q_a, q_m, air, rng, free_axis, depth - 1)
-            + _split(models, model, X_m, X_b, q_m, q_b, air, rng, free_axis, depth - 1))
+    return (_split(models, model, X_a, X_m, q_a, q_m, air, rng, depth - 1)
+            + _split(models, model, X_m, X_b, q_m, q_b, air, rng, depth - 1))
 
 
 class IkSolver(LeafSystem):

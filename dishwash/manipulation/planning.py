@@ -162,9 +162,10 @@ def _check(model: PlanningModel, q: np.ndarray, X_WG: RigidTransform, position_t
     dp, angle = pose_error_about(model.X_WG(q), X_WG, free_axis)
     if dp > position_tolerance + _VERIFY_SLACK or angle > angle_tolerance + _VERIFY_SLACK:
         return f"pose error {1e3 * dp:.1f} mm, {np.degrees(angle):.1f} deg"
-    if turn_tolerance is not None and pose_error(model.X_WG(q), X_WG)[1] > (
-            turn_tolerance + _VERIFY_SLACK):
-        return f"turned {np.degrees(pose_error(model.X_WG(q), X_WG)[1]):.1f} deg"
+    if turn_tolerance is not None:
+        turned = pose_error(model.X_WG(q), X_WG)[1]
+        if turned > turn_tolerance + _VERIFY_SLACK:
+            return f"turned {np.degrees(turned):.1f} deg"
     if not model.config_free(q) or model.clearance(q, 2 * min_distance) < min_distance:
         return "in collision"
     return ""
