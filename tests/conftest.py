@@ -39,17 +39,18 @@ def _bowl_demo(tmp_path_factory, folder: str, width: int, height: int):
 
 
 @pytest.fixture(scope="session")
-def bowl_demo(tmp_path_factory):
-    """A small synthetic wash_bowl demonstration (4 cameras, 96 x 72, 5 fps, realistic noise),
-    made once per test session."""
-    return _bowl_demo(tmp_path_factory, "wash_bowl", 96, 72)
-
-
-@pytest.fixture(scope="session")
 def learn_demo(tmp_path_factory):
     """A small wash_bowl demonstration for learning (4 cameras, 320 x 240, 5 fps, realistic
     noise): the configuration of `dishwash wash --quick`."""
     return _bowl_demo(tmp_path_factory, "learn", 320, 240)
+
+
+@pytest.fixture(scope="session")
+def bowl_demo(learn_demo):
+    """The small synthetic wash_bowl demonstration the recording, segmentation and contact
+    tests read: `learn_demo` itself (a second one at 96 x 72 took 70-140 s of rendering
+    here, a tenth of the suite, for tests that hold at either size)."""
+    return learn_demo
 
 
 @pytest.fixture(scope="session")

@@ -7,11 +7,12 @@ The learning Diagram plays the recording back through the vision and learning sy
 
 The ModelBuilder builds the model clouds over the empty-scene frames (the environment, and
 each object while nothing hides it); pose estimation and contact detection start on the
-next frame. `learn` steps the Diagram frame by frame, keeps the pose trajectories, builds
-the meshes (Poisson + CoACD) in a worker process meanwhile, and writes the policy: the
-primitives with their learned parameters (contact locations in the object frame, object
-poses and contact sets at every contact change, relative to what the object touches, the
-final pose at break contact), atomically with the models.
+next frame. `learn` steps the Diagram frame by frame, keeps the pose trajectories and each
+frame's clouds (once the contacts are known, each held dish is tracked again with the hand
+holding it, `held`), builds the meshes (Poisson + CoACD) in a worker process meanwhile,
+and writes the policy: the primitives with their learned parameters (contact locations in
+the object frame, object poses and contact sets at every contact change, relative to what
+the object touches, the final pose at break contact), atomically with the models.
 """
 
 from __future__ import annotations
@@ -32,11 +33,12 @@ from pydrake.systems.framework import DiagramBuilder
 
 from dishwash.fileio import atomic_write
 from dishwash.learning.contacts import ContactClassifier, single_linkage
+from dishwash.learning.held import track_held
 from dishwash.learning.policy import PolicyWriter
 from dishwash.learning.primitives import Primitive, PrimitiveSequencer
 from dishwash.learning.waypoints import waypoints
 from dishwash.recording.reader import Recording, open_recording
-from dishwash.vision.fusion import PointCloudFusion, Workspace
+from dishwash.vision.fusion import Cloud, PointCloudFusion, Workspace
 from dishwash.vision.models import Model, ModelBuilder, ModelFiles, build_meshes
 from dishwash.vision.object_clouds import ObjectClouds
 from dishwash.vision.player import RecordingPlayer
@@ -157,6 +159,41 @@ class _Trajectory:
         if not self.times or t < self.times[0]:
             return self._first
         return self.poses[int(np.searchsorted(self.times, t + 1e-9)) - 1]
+
+
+def _set_down(p: Primitive) -> float | None:
+    """When a held object is set down on a support for the last time while still held:
+    the last contact made with the environment during the maintained contact, if no break
+    of it follows."""
+    env = sorted((e for e in p.events if e["with"] == "environment"), key=lambda e: e["time"])
+    return env[-1]["time"] if env and env[-1]["contact"] else None
+
+
+def _follow_the_hand(trajectories: dict[str, _Trajectory], primitives: list[Primitive],
+                     models: dict[str, Model], seen: dict[float, dict[str, Cloud]]) -> None:
+    """Each dish's poses over each maintained hand contact tracked again with the hand
+    holding it (`held.track_held`); from where the hand lets go until it takes the dish
+    again, the dish stays where it was left. `seen` is each frame's clouds."""
+    for k, p in enumerate(primitives):
+        if p.type != "maintain_contact" or p.object in FIXTURES or p.object not in trajectories:
+            continue
+        tr, model = trajectories[p.object], models[p.object].cloud
+        t = np.asarray(tr.times)
+        again = [q.start for q in primitives[k + 1:]
+                 if q.object == p.object and q.type == "maintain_contact"]
+        during = np.flatnonzero((t >= p.start - 1e-9) & (t <= p.end + 1e-9))
+        after = np.flatnonzero((t > p.end + 1e-9) & (t < (again[0] if again else np.inf)))
+        if len(during) == 0:
+            continue
+        down = _set_down(p)
+        poses = track_held(model, list(t[during]),
+                           [seen[t[i]].get(p.object, Cloud()) for i in during],
+                           [seen[t[i]].get("hand", Cloud()) for i in during],
+                           tr.at(p.start), [tr.poses[i] for i in during],
+                           None if down is None else int(np.searchsorted(t[during], down)))
+        poses += [poses[-1]] * len(after)
+        for i, X in zip(np.concatenate([during, after]), poses, strict=True):
+            tr.poses[i] = X
 
 
 def _contact_set(contacts: dict, obj: str, t: float) -> list[str]:
@@ -329,6 +366,7 @@ def learn(*, recording, out, segmenter: str = "color", gsam_weights=None, frame_
     # Spawned, not forked: this process holds Drake's and Open3D's threads.
     with PolicyWriter(out, overwrite=overwrite) as writer, _worker() as executor:
         jobs, models, trajectories = {}, {}, {}
+        seen: dict[float, dict[str, Cloud]] = {}  # each tracked frame's clouds
         fitness: dict[str, list[float]] = {}
         t = time.perf_counter()
         for n, i in enumerate(frames):
@@ -353,6 +391,7 @@ def learn(*, recording, out, segmenter: str = "color", gsam_weights=None, frame_
                 for o, est in systems["poses"].estimates(sys_ctx["poses"]).items():
                     trajectories[o].add(time_i, est.X_WO)
                     fitness.setdefault(o, []).append(est.fitness)
+                seen[time_i] = dict(systems["clouds"].get_output_port().Eval(sys_ctx["clouds"]))
             if progress:
                 progress(n + 1, len(frames))
         if not models:
@@ -364,6 +403,7 @@ def learn(*, recording, out, segmenter: str = "color", gsam_weights=None, frame_
         primitives = systems["primitives"].get_output_port().Eval(sys_ctx["primitives"])
         if not primitives:
             raise LearningError(f"{rec.root}: the hand touches nothing: no primitive found")
+        _follow_the_hand(trajectories, primitives, models, seen)
         references = {"water": models["outlet"].X_WO, "outlet": models["outlet"].X_WO,
                       "environment": RigidTransform()}
         policy_prims = [{**p.to_json(), "parameters": parameters(
