@@ -21,12 +21,11 @@ import numpy as np
 from pydrake.math import RigidTransform
 
 from dishwash.vision.fusion import Cloud
-from dishwash.vision.pose import refine
+from dishwash.vision.pose import MIN_POINTS, refine
 
 MOVED = 0.005  # m: the object has left where it rested (the hand has closed on it)
 HAND_REACH = 0.04  # m: hand points this far beyond the object's extent belong to the body
 STILL = 0.03  # m/s: set down, the object is still
-MIN_POINTS = 20  # fewer seen points than this, and a frame keeps the last pose
 VOXEL = 0.005  # m
 
 
@@ -66,7 +65,7 @@ def track_held(model: Cloud, times: list[float], objects: list[Cloud], hands: li
             out[k] = out[landed]
             continue
         observed = Cloud.concatenate([objects[k], hands[k]])
-        if len(objects[k]) + len(hands[k]) >= MIN_POINTS:
+        if len(objects[k]) + len(hands[k]) >= MIN_POINTS:  # else the last pose kept
             # from the last pose; and, as the object may move far between frames (a carry
             # at 5 fps), at the position tracked alone (good to a centimetre while held),
             # turned as last, or as tracked alone: the best fit of the body

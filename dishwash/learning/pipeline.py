@@ -165,8 +165,8 @@ def _set_down(p: Primitive) -> float | None:
     """When a held object is set down on a support for the last time while still held:
     the last contact made with the environment during the maintained contact, if no break
     of it follows."""
-    env = sorted((e for e in p.events if e["with"] == "environment"), key=lambda e: e["time"])
-    return env[-1]["time"] if env and env[-1]["contact"] else None
+    spans = _spans(p.events, "environment", np.inf)
+    return spans[-1][0] if spans and spans[-1][1] == np.inf else None
 
 
 def _follow_the_hand(trajectories: dict[str, _Trajectory], primitives: list[Primitive],

@@ -37,6 +37,7 @@ class PoseEstimate:
 
 
 MIN_FITNESS = 0.6
+MIN_POINTS = 20  # fewer observed points than this, and a frame is not posed
 
 
 def _one_thread(f):
@@ -132,7 +133,7 @@ def estimate_pose(model: Cloud, observed: Cloud, previous: PoseEstimate | None =
     world-aligned axes) placed on the observed centroid, and keep the best fit (thin, nearly
     symmetric objects such as a fork fit flipped almost as well: the prior breaks the tie).
     Raises ValueError if there is nothing to align."""
-    if len(observed) < 20:
+    if len(observed) < MIN_POINTS:
         raise ValueError(f"too few observed points ({len(observed)}) to estimate a pose")
     tracked = previous is not None and previous.ok
     if tracked:
@@ -218,7 +219,7 @@ class IcpPoseEstimator(LeafSystem):
         new = dict(old)
         for name, (model, prior) in models.items():
             cloud = clouds.get(name)
-            if cloud is None or len(cloud) < 20:
+            if cloud is None or len(cloud) < MIN_POINTS:
                 continue  # unseen this frame: keep the last estimate
             previous = old.get(name)
             new[name] = estimate_pose(model, cloud, previous, self._voxel, self._threshold,
