@@ -23,6 +23,7 @@ from dishwash.manipulation.execution import (
 from dishwash.manipulation.grasps import grasps_at
 from dishwash.manipulation.messages import MeshBody, TimedTrajectory
 from dishwash.manipulation.motion import (
+    AIR_TILT,
     MAX_JUMP,
     IkPlan,
     _carried_free,
@@ -30,6 +31,7 @@ from dishwash.manipulation.motion import (
     _fill_in,
     _follow_ik,
     _Models,
+    _reachable,
     _swing,
     in_water_turn,
     plan_ik,
@@ -288,6 +290,39 @@ def test_a_carried_step_whose_segment_collides_is_split(tmp_path):
     same, _ = _fill_in(models, free, poses, [True, True], np.array([a, b]),
                        np.random.default_rng(0))
     np.testing.assert_array_equal(same, [a, b])
+
+
+def test_in_the_air_the_hand_tilts_clear_of_an_overhang(tmp_path):
+    """A carry passes under an overhang (the spout) that one end of the hand meets at the
+    poses themselves, 8 mm deep: in the air the hand tilts (at most AIR_TILT) and passes;
+    in the water or on a support (not `air`) it keeps the poses and the carry fails. The
+    reach's check of the carry's key poses tilts in the air likewise."""
+    models = _Models(RigidTransform())
+    free = models.get((), (), 0.02)
+    lo, hi = np.array([0.45, 0.09, 0.515]), np.array([0.65, 0.2, 0.6])
+    trimesh.creation.box(hi - lo, trimesh.transformations.translation_matrix(
+        (lo + hi) / 2)).export(tmp_path / "spout.obj")
+    model = models.get((MeshBody("spout", (str(tmp_path / "spout.obj"),)),), (), 0.02)
+    down = RotationMatrix.MakeXRotation(np.pi)
+    poses = [RigidTransform(down, [x, 0.0, 0.35]) for x in (0.42, 0.45, 0.48)]
+    rng = np.random.default_rng(0)
+    q0 = solve_ik(free, RigidTransform(down, [0.40, 0.0, 0.35]), Q_READY, rng=rng,
+                  min_distance=0.0).q
+    exact = solve_ik(free, poses[0], q0, rng=rng, min_distance=0.0).q
+    assert model.clearance(exact) < -0.005  # the hand itself meets it: no elbow clears it
+    q, why, _ = _follow_ik(models, model, poses, q0, rng, air=[False] * 3)
+    assert q is None and "in collision" in why
+    assert not _reachable(models, model, poses[1], (q0,), rng).success  # as a reach checks
+    assert _reachable(models, model, poses[1], (q0,), rng, air=True).success
+    q, why, reached = _follow_ik(models, model, poses, q0, rng, air=[True] * 3)
+    assert why == "" and len(q) == 3
+    assert all(model.config_free(qi) for qi in q)
+    assert np.max(np.abs(np.diff(q, axis=0))) <= MAX_JUMP
+    for X, X_reached, qi in zip(poses, reached, q, strict=True):
+        assert X_reached.IsNearlyEqualTo(model.X_WG(qi), 1e-9)
+        assert np.linalg.norm(X_reached.translation() - X.translation()) < 0.005
+        assert 0.0 < X.rotation().InvertAndCompose(X_reached.rotation()).ToAngleAxis(
+            ).angle() <= AIR_TILT + 0.01
 
 
 def test_the_held_object_is_not_checked_over_a_jump_rrt_will_join(box_scene, tmp_path):

@@ -51,6 +51,12 @@ KINEMATIC_RETRIES = 4  # more random seeds for a single pose whose first answer 
 # demonstration's sweep runs 1.1 times round its wall (396 degrees), so a turn kept within
 # this leaves the stream going round all of it (`_follow_ik`)
 WET_TURN = np.radians(15.0)
+# rad the hand may tilt from a carried pose in the air (not in the water, not on a support)
+# where the pose itself is reachable only in collision: a held dish's orientation is learned
+# only to some degrees (README, "held objects": the fork's median error 10 degrees, the
+# bowl's and the cup's p95 8.6 and 8.4), and passing under the spout a few degrees clear the
+# hand of it (`_follow_ik`)
+AIR_TILT = 0.15
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,16 +118,42 @@ def _solve_path(models: _Models, model, poses: list, q_seed, rng, **kw):
     return solve_ik_path(model, poses, q_seed, rng=rng, **kw)
 
 
-def _reachable(models: _Models, model, X_WG, seeds, rng, free_axis=None):
+def _reachable(models: _Models, model, X_WG, seeds, rng, free_axis=None, air=False):
     """Is the tcp pose reachable clear of the kitchen (turned about `free_axis` if given),
-    from any of the seeds (then random starts)?"""
+    from any of the seeds (then random starts)? In the `air`, tilted up to AIR_TILT if
+    need be (as `_follow_ik`)."""
     r = None
     for seed in seeds:
         r = _solve_path(models, model, [X_WG], seed, rng, starts=2, min_distance=0.0,
                         free_axis=free_axis)
         if r.success:
             return r
+    for seed in seeds if air else ():
+        if (t := _tilted(models, model, X_WG, seed, rng, max_jump=None)) is not None:
+            return t
     return r
+
+
+def _tilts(X_WG: RigidTransform) -> list[RigidTransform]:
+    """X_WG tilted about horizontal axes through the tcp (eight round), by half AIR_TILT,
+    then by AIR_TILT."""
+    return [RigidTransform(RotationMatrix(AngleAxis(angle, [np.cos(phi), np.sin(phi), 0.0]))
+                           .multiply(X_WG.rotation()), X_WG.translation())
+            for angle in (AIR_TILT / 2, AIR_TILT) for phi in np.arange(8) * np.pi / 4]
+
+
+def _tilted(models: _Models, model, X_WG, q_seed, rng, max_jump: float | None = MAX_JUMP):
+    """An answer clear of the kitchen in `model` for X_WG tilted (`_tilts`, the least tilt
+    first), from q_seed and within `max_jump` of it if given; None if no tilt has one. IK on
+    the robot alone: in the distance-constrained IK, a start in collision seldom finds the
+    tilt that clears it."""
+    kinematic = models.get((), (), model.opening)
+    for X in _tilts(X_WG):
+        r = solve_ik_path(kinematic, [X], q_seed, rng=rng, starts=1, min_distance=0.0)
+        if r.success and model.config_free(r.q[0]) and (
+                max_jump is None or np.max(np.abs(r.q[0] - q_seed)) <= max_jump):
+            return r
+    return None
 
 
 def _free_axis(request, grasp: Grasp) -> tuple | None:
@@ -210,22 +242,26 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                                          if b.name not in request.touching), (),
                                    max(grasp.width, 0.0), grasp)
                 axis = _free_axis(request, grasp)
-                bad = next(((k, f) for k, X in enumerate(_subsample(follow, FEASIBILITY_POSES))
+                keys = _subsample(list(zip(follow, proposal.poses[1:], strict=True)),
+                                  FEASIBILITY_POSES)
+                bad = next(((k, f) for k, (X, key) in enumerate(keys)
                             if not (f := _reachable(models, carry, X, (r.q[-1], request.q_start),
-                                                    rng, axis)).success), None)
+                                                    rng, axis, air=not key.touching)).success),
+                           None)
                 if bad is not None:
                     reasons.append(f"carrying: key pose {bad[0]}: {bad[1].reason}")
                     continue
                 # then the whole way, as the follow will solve it: from the grasp, each
                 # pose seeded from the last (a few separate poses can each be reachable
                 # while no one arm motion passes through them all)
-                dense, _, wet = _dense(proposal.poses, X_OG)
+                dense, air, wet = _dense(proposal.poses, X_OG)
                 dense = _sliding(dense, X_WG, grasp.push)
                 q_carry, why, _ = _follow_ik(models, carry, dense, r.q[-1], rng,
-                                             free_axis=axis, wet=wet, X_OG=X_OG)
+                                             free_axis=axis, wet=wet, X_OG=X_OG,
+                                             air=_dry(air, wet))
                 if why and axis is not None and any(wet):  # as the follow falls back
                     q_carry, why, _ = _follow_ik(models, carry, dense, r.q[-1], rng,
-                                                 free_axis=axis)
+                                                 free_axis=axis, air=_dry(air, wet))
                 if why:
                     reasons.append(f"carrying: {why}")
                     continue
@@ -278,6 +314,11 @@ def _dense(key_poses, X_OG: RigidTransform, step: float = 0.03, turn: float = 0.
     return out, air, wet
 
 
+def _dry(air: list, wet: list) -> list:
+    """Which of `_dense`'s poses are in the air and out of the water."""
+    return [a and not w for a, w in zip(air, wet, strict=True)]
+
+
 def _swing(a: np.ndarray) -> RotationMatrix:
     """The least rotation that takes the world's z axis to the direction `a`."""
     a = np.asarray(a, float) / np.linalg.norm(a)
@@ -304,7 +345,8 @@ def in_water_turn(X_WO: RigidTransform, psi: float) -> RigidTransform:
 
 
 def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None,
-               free_axis=None, wet=None, X_OG: RigidTransform | None = None) -> tuple:
+               free_axis=None, wet=None, X_OG: RigidTransform | None = None,
+               air=None) -> tuple:
     """IK along the dense tcp poses, each seeded from the last answer; where that fails or
     jumps, from `seeds[i]` if given (the reach's answer for the same pose), then a
     multi-start at that pose (the arm changes branch there, and the path planner joins the
@@ -313,8 +355,9 @@ def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None,
     (`wet[i]`, the grasp being `X_OG` in the object frame): there the dish keeps, within
     WET_TURN, the turn about its axis it entered the water with (`in_water_turn`). Turned
     freely, the bowl turns under the hand as the arm keeps still, and the stream stays on
-    part of its wall (the bowl is symmetric, its dirt is not). Returns (q, reason, the tcp
-    poses reached)."""
+    part of its wall (the bowl is symmetric, its dirt is not). Where a pose in the air
+    (`air[i]`: on no support and not in the water) has no answer on the branch, the hand
+    may tilt up to AIR_TILT from it (`_tilted`). Returns (q, reason, the tcp poses reached)."""
     out, reached, previous = [], [], np.asarray(q_start)
     psi = None
 
@@ -336,10 +379,14 @@ def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None,
             r = _solve_path(models, model, [X], seeds[i], rng, starts=1, **kw)
         if off_branch(r):
             r = _solve_path(models, model, [X], previous, rng, starts=4, **kw)
+        tilted = False
+        if off_branch(r) and air is not None and air[i]:
+            if (t := _tilted(models, model, X, previous, rng)) is not None:
+                r, tilted = t, True
         if not r.success:
             return None, f"{r.reason.split(': ', 1)[-1]} at key pose {i}", []
         out.append(np.asarray(r.q[0]))
-        reached.append(X if free_axis is None else model.X_WG(out[-1]))
+        reached.append(X if free_axis is None and not tilted else model.X_WG(out[-1]))
         previous = out[-1]
     return np.asarray(out), "", reached
 
@@ -367,7 +414,8 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
             seeds = q_checked if (proposal.variant == checked and q_checked is not None
                                   and len(q_checked) == len(poses)) else None
             q, why, reached = _follow_ik(models, model, poses, request.q_start, rng, seeds,
-                                         axis, wet if keep_turn else None, X_OG)
+                                         axis, wet if keep_turn else None, X_OG,
+                                         _dry(air, wet))
             if q is not None:
                 # between the poses reached (turned about the free axis as the IK chose)
                 q, air = _fill_in(models, model, reached, air, q, rng)
