@@ -39,8 +39,10 @@ LOCAL_HULL = 0.03  # m round the contact: the part of an open mesh a pinch close
 # A pinch of a flat dish (a fork, 4 mm thick) from what it lies on: the pads' lowest spheres
 # are 2 mm above the fingertips, so the fingertips rest on the counter, as the demonstrator's
 # did. They aim this far below the counter's reconstructed top (which stands 3-5 mm proud of
-# the real one): the arm's soft joints then press them on it with a few newtons.
-SUPPORT_PRESS = 0.006
+# the real one): the arm's soft joints then press them on it with a few newtons. At 6 mm
+# the pads met the fork's 4 mm handle at its top edge and squeezed it out in 2 of 3 pinches
+# planned in a lab trial (scripted in the station, README stop 18); at 9 mm all 3 lifted it.
+SUPPORT_PRESS = 0.009
 SUPPORT_APPROACH = np.cos(np.radians(25.0))  # such a pinch comes from within 25 deg of above
 PAD_REACH = 0.013  # m from the tcp along the approach to the pads' lowest spheres
 FLAT = 0.02  # m: a dish whose model stands less than this above its support is pinched so
