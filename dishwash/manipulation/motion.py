@@ -356,8 +356,9 @@ def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None,
     WET_TURN, the turn about its axis it entered the water with (`in_water_turn`). Turned
     freely, the bowl turns under the hand as the arm keeps still, and the stream stays on
     part of its wall (the bowl is symmetric, its dirt is not). Where a pose in the air
-    (`air[i]`: on no support and not in the water) has no answer on the branch, the hand
-    may tilt up to AIR_TILT from it (`_tilted`). Returns (q, reason, the tcp poses reached)."""
+    (`air[i]`: on no support and not in the water) has no answer at all, the hand may tilt
+    up to AIR_TILT from it (`_tilted`, on the last answer's branch). Returns (q, reason,
+    the tcp poses reached)."""
     out, reached, previous = [], [], np.asarray(q_start)
     psi = None
 
@@ -380,7 +381,7 @@ def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None,
         if off_branch(r):
             r = _solve_path(models, model, [X], previous, rng, starts=4, **kw)
         tilted = False
-        if off_branch(r) and air is not None and air[i]:
+        if not r.success and air is not None and air[i]:
             if (t := _tilted(models, model, X, previous, rng)) is not None:
                 r, tilted = t, True
         if not r.success:
