@@ -6,6 +6,7 @@ from pydrake.systems.primitives import LogVectorOutput
 from pydrake.trajectories import PiecewisePolynomial
 
 from dishwash.manipulation.command import (
+    HAND_SPEED,
     LIMIT_MARGIN,
     LOAD_SPEED,
     LOAD_TIME,
@@ -151,6 +152,27 @@ def test_command_stream_tracks_a_toppra_trajectory_within_all_limits(seed, recor
     assert command.GetOutputPort("hand.position").Eval(command_context)[0] == 0.02
     np.testing.assert_allclose(command.GetOutputPort("fr3.velocity").Eval(command_context), 0.0,
                                atol=1e-6)
+
+
+def test_the_hand_opening_moves_at_the_hand_speed():
+    """A new opening is not stepped to (the fingers would shut at up to 1 m/s and strike a
+    thin handle): the command moves to it at HAND_SPEED, and then holds it exactly."""
+    q0 = waypoints(0)[0]
+    command = FrankaPdCommand(q0)
+    builder = DiagramBuilder()
+    builder.AddSystem(command)
+    log = LogVectorOutput(command.GetOutputPort("hand.position"), builder, PERIOD)
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    command_context = command.GetMyContextFromRoot(context)
+    hold = PiecewisePolynomial(np.asarray(q0).reshape(-1, 1))
+    command.GetInputPort("trajectory").FixValue(command_context, TimedTrajectory(
+        step=1, trajectory=hold, opening=0.0, force=40.0))
+    Simulator(diagram, context).AdvanceTo(1.0)
+    t, opening = log.FindLog(context).sample_times(), log.FindLog(context).data()[0]
+    assert np.max(np.abs(np.diff(opening))) <= HAND_SPEED * PERIOD + 1e-12
+    assert opening[np.searchsorted(t, 0.3)] == pytest.approx(0.08 - 0.3 * HAND_SPEED, abs=2e-3)
+    assert opening[-1] == 0.0
 
 
 def test_failure_mid_motion_brakes_and_holds_the_position_and_hand_command():

@@ -63,6 +63,11 @@ LIMIT_MARGIN = 0.05
 #: rad/s: the load offset learns only while every joint's desired speed is below this (a
 #: fast motion's lag is dynamic: integrated, it swung the offset by 0.13 rad in 0.5 s)
 LOAD_SPEED = 0.15
+#: m/s: how fast the hand's commanded opening moves to a new one, as a gripper's move or grasp
+#: command takes a speed. Stepped at once, the fingers shut at up to 1 m/s under the force
+#: limit: on the fork's 4 mm handle they struck its edges, tipped it up and rode over it
+#: (lab trial, README stop 18), where closing at 0.07 m/s in a scripted run lifted it.
+HAND_SPEED = 0.1
 
 
 @dataclass(frozen=True, eq=False)
@@ -209,8 +214,8 @@ class FrankaPdCommand(LeafSystem):
     Every 1 ms it samples the trajectory's joint positions (rad) at the time the new command
     is output (one period ahead) and passes them through `jerk_limited_step`: `fr3.position`
     and `fr3.velocity` are the command's position and velocity, within the FR3's position,
-    velocity, acceleration and jerk limits. The hand gets the trajectory's opening (m) and force
-    (N).
+    velocity, acceleration and jerk limits. The hand gets the trajectory's force (N) and its
+    opening (m), reached at HAND_SPEED.
 
     Load: the PD arm's gravity compensation knows the robot, not what it holds. With
     Polymetis' soft gains a bowl of water held at arm's length sags it centimetres below its
@@ -292,7 +297,10 @@ class FrankaPdCommand(LeafSystem):
         else:
             t = context.get_time() + PERIOD
             desired = np.stack([message.q(t - i * PERIOD) for i in range(3)])
-            discrete_state.set_value(self._hand, [message.opening, message.force])
+            opening = context.get_discrete_state(self._hand).get_value()[0]
+            gap, step = message.opening - opening, HAND_SPEED * PERIOD
+            opening = message.opening if abs(gap) <= step else opening + np.sign(gap) * step
+            discrete_state.set_value(self._hand, [opening, message.force])
             slow = np.max(np.abs(desired[0] - desired[1])) / PERIOD < LOAD_SPEED
             if message.carrying and slow and self._measured.HasValue(context):
                 measured = self._measured.Eval(context)
