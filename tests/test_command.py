@@ -154,17 +154,23 @@ def test_command_stream_tracks_a_toppra_trajectory_within_all_limits(seed, recor
                                atol=1e-6)
 
 
+def _command_alone(q0, logged: str):
+    """A FrankaPdCommand alone in a Diagram with its `logged` output logged every tick:
+    (diagram, context, command, its context, the log sink)."""
+    command = FrankaPdCommand(q0)
+    builder = DiagramBuilder()
+    builder.AddSystem(command)
+    log = LogVectorOutput(command.GetOutputPort(logged), builder, PERIOD)
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    return diagram, context, command, command.GetMyContextFromRoot(context), log
+
+
 def test_the_hand_opening_moves_at_the_hand_speed():
     """A new opening is not stepped to (the fingers would shut at up to 1 m/s and strike a
     thin handle): the command moves to it at HAND_SPEED, and then holds it exactly."""
     q0 = waypoints(0)[0]
-    command = FrankaPdCommand(q0)
-    builder = DiagramBuilder()
-    builder.AddSystem(command)
-    log = LogVectorOutput(command.GetOutputPort("hand.position"), builder, PERIOD)
-    diagram = builder.Build()
-    context = diagram.CreateDefaultContext()
-    command_context = command.GetMyContextFromRoot(context)
+    diagram, context, command, command_context, log = _command_alone(q0, "hand.position")
     hold = PiecewisePolynomial(np.asarray(q0).reshape(-1, 1))
     command.GetInputPort("trajectory").FixValue(command_context, TimedTrajectory(
         step=1, trajectory=hold, opening=0.0, force=40.0))
@@ -179,13 +185,7 @@ def test_failure_mid_motion_brakes_and_holds_the_position_and_hand_command():
     path = waypoints(3)
     retimed = retime(path_through(path), velocity_limits=LIMITS.velocity,
                      acceleration_limits=LIMITS.acceleration)
-    command = FrankaPdCommand(path[0])
-    builder = DiagramBuilder()
-    builder.AddSystem(command)
-    log = LogVectorOutput(command.GetOutputPort("fr3.position"), builder, PERIOD)
-    diagram = builder.Build()
-    context = diagram.CreateDefaultContext()
-    command_context = command.GetMyContextFromRoot(context)
+    diagram, context, command, command_context, log = _command_alone(path[0], "fr3.position")
     port = command.GetInputPort("trajectory")
     moving = TimedTrajectory(step=1, trajectory=retimed.trajectory, opening=0.03, force=15.0)
     port.FixValue(command_context, moving)
