@@ -255,13 +255,12 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                 # pose seeded from the last (a few separate poses can each be reachable
                 # while no one arm motion passes through them all)
                 dense, air, wet = _dense(proposal.poses, X_OG)
-                dense = _sliding(dense, X_WG, grasp.push)
+                dense, dry = _sliding(dense, X_WG, grasp.push), _dry(air, wet)
                 q_carry, why, _ = _follow_ik(models, carry, dense, r.q[-1], rng,
-                                             free_axis=axis, wet=wet, X_OG=X_OG,
-                                             air=_dry(air, wet))
+                                             free_axis=axis, wet=wet, X_OG=X_OG, air=dry)
                 if why and axis is not None and any(wet):  # as the follow falls back
                     q_carry, why, _ = _follow_ik(models, carry, dense, r.q[-1], rng,
-                                                 free_axis=axis, air=_dry(air, wet))
+                                                 free_axis=axis, air=dry)
                 if why:
                     reasons.append(f"carrying: {why}")
                     continue
