@@ -184,6 +184,21 @@ def box_scene(tmp_path_factory):
     return root, cube, X_WO
 
 
+def _lift_and_carry(X_WO: RigidTransform) -> tuple:
+    """Key poses: on the table, lifted 15 cm, carried 25 cm sideways."""
+    up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
+    beyond = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.25, 0.15])
+    return KeyPose(0.0, X_WO, ("environment",)), KeyPose(1.0, up), KeyPose(2.0, beyond)
+
+
+def _box_body(folder, name: str, size, centre) -> MeshBody:
+    """A box obstacle written to `folder` as a world MeshBody."""
+    box = trimesh.creation.box(size)
+    box.apply_translation(centre)
+    box.export(folder / f"{name}.obj")
+    return MeshBody(name, (str(folder / f"{name}.obj"),))
+
+
 def test_ik_reaches_a_grasp_and_reports_an_unreachable_one(box_scene):
     root, cube, X_WO = box_scene
     models = _Models(RigidTransform())
@@ -325,6 +340,31 @@ def test_in_the_air_the_hand_tilts_clear_of_an_overhang(tmp_path):
             ).angle() <= AIR_TILT + 0.01
 
 
+def test_a_reach_whose_carry_takes_the_held_object_through_the_kitchen_is_refused(
+        box_scene, tmp_path):
+    """The reach checks the carry with the object in the hand, as the follow will: a block
+    that only the cube's underside meets on its way (the arm and the fingers pass above
+    it) leaves no grasp, for that reason; without the block one is taken."""
+    root, cube, X_WO = box_scene
+    block = _box_body(tmp_path, "block", [0.04, 0.04, 0.02],
+                      X_WO.translation() + [0.0, 0.125, 0.15])
+    models = _Models(RigidTransform())
+    grasps = tuple(grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[:2])
+    poses = _lift_and_carry(X_WO)
+    cube_body = MeshBody("cube", (str(root / "cube.obj"),), X_WO)
+    for obstacles, free in (((), True), ((block,), False)):
+        request = PlanRequest(step=1, kind="reach", q_start=Q_READY, touching=("cube",),
+                              bodies=(*obstacles, cube_body), poses=poses, grasps=grasps,
+                              label="reach")
+        plan = plan_ik(request, propose(list(poses), "none", tilt=False), models,
+                       np.random.default_rng(0))
+        if free:
+            assert plan.failure is None
+        else:
+            assert plan.failure is not None
+            assert f"{len(grasps)}× carrying: the held object collides" in plan.failure
+
+
 def test_the_held_object_is_not_checked_over_a_jump_rrt_will_join(box_scene, tmp_path):
     """A swing of the first joint by 1.2 rad (a jump: `_join_jumps` plans it again by
     RRT-Connect with the object in the hand) whose straight segment takes the held cube
@@ -351,19 +391,14 @@ def test_a_grasp_is_taken_only_if_the_whole_carry_is_free(box_scene, tmp_path):
     """Lifted, then carried sideways through a wall: each key pose is clear, the way
     between them is not, so no grasp is taken; without the wall one is."""
     root, cube, X_WO = box_scene
-    wall = trimesh.creation.box([0.4, 0.02, 0.5])
-    wall.apply_translation([0.45, 0.12, 0.5])
-    wall.export(tmp_path / "wall.obj")
+    wall = _box_body(tmp_path, "wall", [0.4, 0.02, 0.5], [0.45, 0.12, 0.5])
     models = _Models(RigidTransform())
     grasps = tuple(grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[:4])
-    up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
-    beyond = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.25, 0.15])
-    poses = (KeyPose(0.0, X_WO, ("environment",)), KeyPose(1.0, up), KeyPose(2.0, beyond))
+    poses = _lift_and_carry(X_WO)
     table = MeshBody("table", (str(root / "table.obj"),))
     cube_body = MeshBody("cube", (str(root / "cube.obj"),), X_WO)
     for bodies, free in (((table, cube_body), True),
-                         ((table, MeshBody("wall", (str(tmp_path / "wall.obj"),)), cube_body),
-                          False)):
+                         ((table, wall, cube_body), False)):
         request = PlanRequest(step=1, kind="reach", q_start=Q_READY, bodies=bodies,
                               touching=("cube",), poses=poses, grasps=grasps, label="reach")
         plan = plan_ik(request, propose(list(poses), "none", tilt=False), models,
@@ -392,14 +427,12 @@ def test_a_carry_that_takes_the_held_object_through_the_kitchen_is_refused(box_s
     refused, in the IK, after every proposal was tried (the path planner used to refuse it
     later, without trying the others). Without the block it is taken."""
     root, cube, X_WO = box_scene
-    block = trimesh.creation.box([0.04, 0.04, 0.02])
-    block.apply_translation(X_WO.translation() + [0.0, 0.125, 0.15])
-    block.export(tmp_path / "block.obj")
+    block = _box_body(tmp_path, "block", [0.04, 0.04, 0.02],
+                      X_WO.translation() + [0.0, 0.125, 0.15])
     models = _Models(RigidTransform())
     grasp = grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[0]
-    up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
-    beyond = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.25, 0.15])
-    poses = (KeyPose(0.0, up), KeyPose(1.0, beyond))
+    poses = _lift_and_carry(X_WO)[1:]
+    up = poses[0].X_WO
     held = MeshBody("cube", (str(root / "cube.obj"),), grasp.X_OG.inverse(), "hand")
     rng = np.random.default_rng(0)
     start = plan_ik(PlanRequest(step=1, kind="reach", q_start=Q_READY, bodies=(),
@@ -407,8 +440,7 @@ def test_a_carry_that_takes_the_held_object_through_the_kitchen_is_refused(box_s
                     propose([KeyPose(0.0, up)], "none", tilt=False), models, rng)
     assert start.failure is None
     proposals = propose(list(poses), "none", tilt=False)
-    for obstacles, free in (((), True),
-                            ((MeshBody("block", (str(tmp_path / "block.obj"),)),), False)):
+    for obstacles, free in (((), True), ((block,), False)):
         follow = PlanRequest(step=2, kind="follow", q_start=start.q[-1],
                              bodies=(*obstacles, held), poses=poses, grasps=(grasp,),
                              label="carry")

@@ -28,7 +28,7 @@ from pydrake.systems.framework import LeafSystem
 
 from dishwash.learning.waypoints import interpolate
 from dishwash.manipulation.grasps import SUPPORT_PRESS, Grasp
-from dishwash.manipulation.messages import StepMemo, step_key
+from dishwash.manipulation.messages import MeshBody, StepMemo, step_key
 from dishwash.manipulation.planning import rrt_connect, solve_ik_path
 from dishwash.manipulation.planning_model import build_planning_model
 from dishwash.manipulation.retiming import JointPath
@@ -175,6 +175,13 @@ def _without_held(bodies: tuple) -> tuple:
     return tuple(b for b in bodies if b.parent != "hand")
 
 
+def _in_hand(request, X_OG: RigidTransform) -> MeshBody:
+    """The reach's object as the follow carries it: in the hand, held at X_OG (the grasp
+    in the object's frame)."""
+    body = next(b for b in request.bodies if b.name in request.touching)
+    return MeshBody(body.name, body.parts, X_OG.inverse(), "hand")
+
+
 def _subsample(items: list, n: int) -> list:
     if len(items) <= n:
         return list(items)
@@ -238,9 +245,9 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                               grasp.push)
             if follow:
                 # carried, the object is in the hand, not where it stood
-                carry = models.get(tuple(b for b in _without_held(request.bodies)
-                                         if b.name not in request.touching), (),
-                                   max(grasp.width, 0.0), grasp)
+                carry_bodies = tuple(b for b in _without_held(request.bodies)
+                                     if b.name not in request.touching)
+                carry = models.get(carry_bodies, (), max(grasp.width, 0.0), grasp)
                 axis = _free_axis(request, grasp)
                 keys = _subsample(list(zip(follow, proposal.poses[1:], strict=True)),
                                   FEASIBILITY_POSES)
@@ -263,6 +270,14 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                                                  free_axis=axis, air=dry)
                 if why:
                     reasons.append(f"carrying: {why}")
+                    continue
+                # The object in the hand must clear the kitchen too, as the follow checks
+                # it (fork seed 1, stop 18: the arm passed, the fork's model did not; the
+                # follow refused the carry only after the fork was pinched).
+                if not grasp.push and not _held_free(
+                        models.get((*carry_bodies, _in_hand(request, X_OG)), (),
+                                   max(grasp.width, 0.0)), q_carry, air, over_jumps=False):
+                    reasons.append("carrying: the held object collides while it is carried")
                     continue
             else:
                 q_carry = None
@@ -597,12 +612,17 @@ def _carried_free(request, plan: IkPlan, models: _Models, over_jumps: bool = Tru
     are not checked: before `_join_jumps` replaces them by RRT-Connect paths planned with
     the object in the hand, their straight segments are not the way the arm goes."""
     held = models.get(request.bodies, request.touching, plan.grasp.width)
-    q = np.asarray(plan.q)
-    cut = [k for k in range(1, len(q)) if not plan.air[k] or not plan.air[k - 1]
+    return _held_free(held, plan.q, plan.air, over_jumps)
+
+
+def _held_free(held, q, air, over_jumps: bool = True) -> bool:
+    """`_carried_free` in the planning model `held` (the object in the hand): the runs of
+    configurations `q` in the `air`, each checked along its straight segments."""
+    q = np.asarray(q)
+    cut = [k for k in range(1, len(q)) if not air[k] or not air[k - 1]
            or (not over_jumps and np.max(np.abs(q[k] - q[k - 1])) > MAX_JUMP)]
     runs = np.split(np.arange(len(q)), cut)
-    return all(held.path_free(q[run]) for run in runs
-               if len(run) and plan.air[run[0]])
+    return all(held.path_free(q[run]) for run in runs if len(run) and air[run[0]])
 
 
 class RrtConnectPlanner(LeafSystem):
