@@ -263,20 +263,23 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                 # while no one arm motion passes through them all)
                 dense, air, wet = _dense(proposal.poses, X_OG)
                 dense, dry = _sliding(dense, X_WG, grasp.push), _dry(air, wet)
-                q_carry, why, _ = _follow_ik(models, carry, dense, r.q[-1], rng,
-                                             free_axis=axis, wet=wet, X_OG=X_OG, air=dry)
+                q_carry, why, reached = _follow_ik(models, carry, dense, r.q[-1], rng,
+                                                   free_axis=axis, wet=wet, X_OG=X_OG,
+                                                   air=dry)
                 if why and axis is not None and any(wet):  # as the follow falls back
-                    q_carry, why, _ = _follow_ik(models, carry, dense, r.q[-1], rng,
-                                                 free_axis=axis, air=dry)
+                    q_carry, why, reached = _follow_ik(models, carry, dense, r.q[-1], rng,
+                                                       free_axis=axis, air=dry)
                 if why:
                     reasons.append(f"carrying: {why}")
                     continue
-                # The object in the hand must clear the kitchen too, as the follow checks
-                # it (fork seed 1, stop 18: the arm passed, the fork's model did not; the
-                # follow refused the carry only after the fork was pinched).
+                # With the object in the hand, filled in as the follow fills it in, the
+                # carry must clear the kitchen too (fork seed 1, stop 18: the arm passed,
+                # the fork's model did not; the follow refused it after the pinch).
                 if not grasp.push and not _held_free(
                         models.get((*carry_bodies, _in_hand(request, X_OG)), (),
-                                   max(grasp.width, 0.0)), q_carry, air, over_jumps=False):
+                                   max(grasp.width, 0.0)),
+                        *_fill_in(models, carry, reached, air, q_carry, rng),
+                        over_jumps=False):
                     reasons.append("carrying: the held object collides while it is carried")
                     continue
             else:
