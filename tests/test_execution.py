@@ -362,7 +362,8 @@ def test_a_reach_whose_carry_takes_the_held_object_through_the_kitchen_is_refuse
             assert plan.failure is None
         else:
             assert plan.failure is not None
-            assert f"{len(grasps)}× carrying: the held object collides" in plan.failure
+            assert f"{len(grasps)}× carrying: with the object in the hand, the carry collides" \
+                in plan.failure
 
 
 def test_the_held_object_is_not_checked_over_a_jump_rrt_will_join(box_scene, tmp_path):

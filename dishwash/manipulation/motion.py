@@ -280,7 +280,7 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                                    max(grasp.width, 0.0)),
                         *_fill_in(models, carry, reached, air, q_carry, rng),
                         over_jumps=False):
-                    reasons.append("carrying: the held object collides while it is carried")
+                    reasons.append("carrying: with the object in the hand, the carry collides")
                     continue
             else:
                 q_carry = None
