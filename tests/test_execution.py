@@ -454,7 +454,7 @@ def test_a_carry_that_takes_the_held_object_through_the_kitchen_is_refused(box_s
 
 
 def test_a_branch_change_rrt_cannot_join_gives_way_to_the_next_proposal(box_scene,
-                                                                         monkeypatch):
+                                                                         monkeypatch, caplog):
     """Each proposal's carry swings the first joint by 1.2 rad (a branch change): the IK
     joins it by RRT-Connect before taking the proposal, so a join that fails on the first
     proposal (bowl seed 1, stop 14: the whole step failed) gives way to the second; the plan
@@ -481,8 +481,11 @@ def test_a_branch_change_rrt_cannot_join_gives_way_to_the_next_proposal(box_scen
     follow = PlanRequest(step=2, kind="follow", q_start=a, bodies=(held,), poses=poses,
                          grasps=(grasp,), label="carry")
     monkeypatch.setattr(motion, "rrt_connect", first_fails)
-    plan = plan_ik(follow, proposals, models, np.random.default_rng(0))
+    with caplog.at_level("INFO", logger="dishwash.manipulation.motion"):
+        plan = plan_ik(follow, proposals, models, np.random.default_rng(0))
     assert plan.failure is None and plan.tried == 2 and len(calls) == 2
+    added = len(plan.q) - 2  # the join is logged: where, and what it added
+    assert f"branch changes before configurations 1 ({added} added) of 2" in caplog.text
     assert np.abs(np.diff(plan.q, axis=0)).max() <= MAX_JUMP
     np.testing.assert_array_equal(plan.q[[0, -1]], [a, b])
     assert plan_path(follow, plan, models, np.random.default_rng(0)).failure is None

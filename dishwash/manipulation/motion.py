@@ -596,6 +596,7 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
     path, planned with the object in the hand (in the air, where such jumps happen)."""
     held = models.get(request.bodies, request.touching, plan.grasp.width)
     q, air = [np.asarray(plan.q[0])], [plan.air[0] if plan.air else True]
+    joined = []
     for k in range(1, len(plan.q)):
         a, b = np.asarray(plan.q[k - 1]), np.asarray(plan.q[k])
         if np.max(np.abs(b - a)) > MAX_JUMP:
@@ -604,8 +605,12 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
                 return None
             q += list(link[1:-1])
             air += [True] * (len(link) - 2)
+            joined.append(f"{k} ({len(link) - 2} added)")
         q.append(b)
         air.append(plan.air[k] if k < len(plan.air) else True)
+    if joined:  # a join leaves the demonstrated path: where, when a run is traced
+        logger.info("follow: RRT-Connect joins the branch changes before configurations %s "
+                    "of %d", ", ".join(joined), len(plan.q))
     return replace(plan, q=np.asarray(q), air=tuple(air))
 
 
