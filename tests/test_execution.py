@@ -296,14 +296,14 @@ def test_a_carried_step_whose_segment_collides_is_split(tmp_path):
     poses = [free.X_WG(a), free.X_WG(b)]
     assert model.config_free(a) and model.config_free(b)
     assert not model.path_free(np.array([a, b]))
-    q, air = _fill_in(models, model, poses, [True, True], np.array([a, b]),
-                      np.random.default_rng(0))
-    assert len(q) > 2 and len(air) == len(q)
+    q, air, wet = _fill_in(models, model, poses, [True, True], [False, False],
+                           np.array([a, b]), np.random.default_rng(0))
+    assert len(q) > 2 and len(air) == len(q) == len(wet) and not any(wet)
     np.testing.assert_array_equal(q[0], a)
     np.testing.assert_array_equal(q[-1], b)
     assert model.path_free(q)
-    same, _ = _fill_in(models, free, poses, [True, True], np.array([a, b]),
-                       np.random.default_rng(0))
+    same, _, _ = _fill_in(models, free, poses, [True, True], [False, False],
+                          np.array([a, b]), np.random.default_rng(0))
     np.testing.assert_array_equal(same, [a, b])
 
 
@@ -450,6 +450,46 @@ def test_a_carry_that_takes_the_held_object_through_the_kitchen_is_refused(box_s
             assert plan.failure is None
         else:
             assert plan.failure is not None and "held object collides" in plan.failure
+            assert plan.tried == len(proposals)
+
+
+def test_once_rinsed_a_carry_back_under_the_stream_is_refused(box_scene, tmp_path):
+    """A cube held in the water (`stream` hangs from an outlet above it), then carried 20 cm
+    sideways: taken, though the arm stays in the stream's column while the cube is in it
+    (only a held object keeps clear of the water). Carried back under the stream after
+    that (a rinsed bowl would fill again), it is refused for that, after every proposal."""
+    root, cube, X_WO = box_scene
+    models = _Models(RigidTransform())
+    grasp = grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[0]
+    up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
+    side = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.2, 0.15])
+    held = MeshBody("cube", (str(root / "cube.obj"),), grasp.X_OG.inverse(), "hand")
+    column = trimesh.creation.cylinder(0.02, 0.6)
+    column.apply_translation([0.0, 0.0, -0.3])
+    column.export(tmp_path / "stream.obj")
+    stream = MeshBody("stream", (str(tmp_path / "stream.obj"),),
+                      RigidTransform(up.translation() + [0.0, 0.0, 0.15]), held_only=True)
+    rng = np.random.default_rng(0)
+    start = plan_ik(PlanRequest(step=1, kind="reach", q_start=Q_READY, bodies=(),
+                                poses=(KeyPose(0.0, up),), grasps=(grasp,), label="at"),
+                    propose([KeyPose(0.0, up)], "none", tilt=False), models, rng)
+    assert start.failure is None
+    in_stream = models.get((held, stream), (), grasp.width)
+    assert not in_stream.config_free(start.q[-1])
+    assert models.get((stream,), (), grasp.width).config_free(start.q[-1])  # the arm alone
+    for back, free in ((False, True), (True, False)):
+        poses = (KeyPose(0.0, up, ("water",)), KeyPose(1.0, side),
+                 KeyPose(2.0, up if back else RigidTransform(side.translation() + [0, 0.1, 0])))
+        proposals = propose(list(poses), "none", tilt=False)
+        follow = PlanRequest(step=2, kind="follow", q_start=start.q[-1], bodies=(held,),
+                             poses=poses, grasps=(grasp,), stream=stream, label="carry")
+        plan = plan_ik(follow, proposals, models, np.random.default_rng(1))
+        if free:
+            assert plan.failure is None and any(plan.wet) and not plan.wet[-1]
+            assert plan_path(follow, plan, models, np.random.default_rng(2)).failure is None
+        else:
+            assert plan.failure is not None
+            assert "passes under the stream again" in plan.failure
             assert plan.tried == len(proposals)
 
 

@@ -112,6 +112,10 @@ def stand_as_demonstrated(X_now: RigidTransform, X_demo: RigidTransform) -> Rigi
 #: certain thing perception gives (its ICP pose came out 86 degrees off in the lab): turned
 #: with it, a bowl was to be rinsed upside down.
 POSITION_ONLY = ("water", "outlet")
+#: m: the running water's column as the planner keeps a held dish out of it once the dish is
+#: rinsed (the lab's stream is 9 mm across in radius, and the outlet is posed to about a
+#: centimetre); it falls this far below the outlet, past any sink's bottom.
+STREAM_RADIUS, STREAM_LENGTH = 0.02, 0.6
 
 
 def _anchors(params: dict, X_start_now: RigidTransform, X_start_demo: RigidTransform,
@@ -292,6 +296,9 @@ class PlanRequest:
     retreat: float = 0.0  # m back along the tcp's approach axis first ("move")
     tilt: bool = True  # may the proposer tilt the object in the air (not a lever on its hinge)
     stream_xy: tuple | None = None  # where the water falls, under the perceived outlet
+    # the running stream (a `held_only` MeshBody) where the held object is rinsed: once out
+    # of it, the object keeps clear of it (a dish carried under it again fills again)
+    stream: MeshBody | None = None
     carry: tuple = ()  # for a follow: the carry the reach checked (`IkPlan.carry`)
     label: str = ""
 
@@ -648,6 +655,7 @@ class PolicyExecutor(LeafSystem):
                                 grasps=tuple(grasps), bodies=self._bodies(p, p.poses),
                                 touching=(obj,), opening=HAND_MAX_OPENING,
                                 tilt=holds_object(obj), stream_xy=self._stream(p),
+                                stream=self._stream_body(p, obj, poses),
                                 label=f"reach the {obj}")
         return replace(p, phase="reach", step=p.step + 1, request=request)
 
@@ -655,6 +663,19 @@ class PolicyExecutor(LeafSystem):
         if "outlet" not in p.poses:
             return None
         return tuple(float(x) for x in p.poses["outlet"].translation()[:2])
+
+    def _stream_body(self, p: Progress, obj: str, poses) -> MeshBody | None:
+        """The stream under the perceived outlet, where the held `obj` is rinsed."""
+        if (not holds_object(obj) or "outlet" not in p.poses
+                or not any("water" in k.touching for k in poses)):
+            return None
+        part = self._work / "stream.obj"
+        if not part.is_file():
+            column = trimesh.creation.cylinder(STREAM_RADIUS, STREAM_LENGTH, sections=16)
+            column.apply_translation([0.0, 0.0, -STREAM_LENGTH / 2])  # hangs from the outlet
+            column.export(part)
+        return MeshBody("stream", (str(part),), RigidTransform(p.poses["outlet"].translation()),
+                        "world", held_only=True)
 
     def _refs_now(self, p: Progress) -> dict:
         refs = {"environment": RigidTransform()}
@@ -686,6 +707,7 @@ class PolicyExecutor(LeafSystem):
             # a held dish is part of the hand in the planning model; a pushed lever is touched
             touching=() if holds_object(obj) else (obj,), opening=0.0, force=GRASP_FORCE,
             tilt=holds_object(obj), stream_xy=self._stream(p), carry=p.carry,
+            stream=self._stream_body(p, obj, poses),
             min_duration=float(prim["end"]) - float(prim["start"]),
             label=f"{obj}: maintain the contact")
         return replace(p, phase="follow", primitive=k, step=p.step + 1, request=request)

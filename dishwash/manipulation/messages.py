@@ -23,6 +23,9 @@ class MeshBody:
     parts: tuple = ()
     X_PB: RigidTransform = field(default_factory=RigidTransform)
     parent: str = "world"
+    # a world body only a held object keeps clear of (the running stream: the arm may pass
+    # through the water, a dish carried under it fills again)
+    held_only: bool = False
 
 
 @dataclass(frozen=True)

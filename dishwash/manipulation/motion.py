@@ -70,6 +70,7 @@ class IkPlan:
     failure: str | None = None
     tried: int = 0
     air: tuple = ()  # for a follow: which of the configurations hold the object in the air
+    wet: tuple = ()  # and which hold it in the water
     # for a reach: the carry it checked, (variant, q): the proposal's (tilt, scale, drop)
     # and the configurations along its dense poses, for the follow to start from
     carry: tuple = ()
@@ -88,8 +89,8 @@ class _Models:
         """The model; with a `grasp` that pinches from the support, its fingers padded by
         FINGERS_ON_SUPPORT."""
         fingers = FINGERS_ON_SUPPORT if grasp is not None and grasp.support else None
-        key = (tuple((b.name, b.parent, tuple(np.round(b.X_PB.GetAsMatrix4(), 6).ravel()))
-                     for b in bodies), tuple(touching), round(opening, 4), fingers)
+        key = (tuple((b.name, b.parent, tuple(np.round(b.X_PB.GetAsMatrix4(), 6).ravel()),
+                      b.held_only) for b in bodies), tuple(touching), round(opening, 4), fingers)
         if key not in self._memo:
             if len(self._memo) > 32:
                 self._memo.clear()
@@ -275,13 +276,20 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                 # With the object in the hand, filled in as the follow fills it in, the
                 # carry must clear the kitchen too (fork seed 1, stop 18: the arm passed,
                 # the fork's model did not; the follow refused it after the pinch).
-                if not grasp.push and not _held_free(
-                        models.get((*carry_bodies, _in_hand(request, X_OG)), (),
-                                   max(grasp.width, 0.0)),
-                        *_fill_in(models, carry, reached, air, q_carry, rng),
-                        over_jumps=False):
-                    reasons.append("carrying: with the object in the hand, the carry collides")
-                    continue
+                if not grasp.push:
+                    in_hand = (*carry_bodies, _in_hand(request, X_OG))
+                    q_in, air_in, wet_in = _fill_in(models, carry, reached, air, wet, q_carry,
+                                                    rng)
+                    if not _held_free(models.get(in_hand, (), max(grasp.width, 0.0)), q_in,
+                                      air_in, over_jumps=False):
+                        reasons.append("carrying: with the object in the hand, the carry "
+                                       "collides")
+                        continue
+                    if not _kept_out(_stream_model(request, in_hand, grasp.width, models),
+                                     q_in, air_in, wet_in, over_jumps=False):
+                        reasons.append("carrying: rinsed, the object passes under the stream "
+                                       "again")
+                        continue
             else:
                 q_carry = None
             # the grasp in the request's frame (the start pose is never tilted)
@@ -436,14 +444,17 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
                                          _dry(air, wet))
             if q is not None:
                 # between the poses reached (turned about the free axis as the IK chose)
-                q, air = _fill_in(models, model, reached, air, q, rng)
-                plan = IkPlan(request.step, q, grasp, tried=len(reasons) + 1, air=air,
-                              kept_turn=keep_turn and any(wet))
+                q, q_air, q_wet = _fill_in(models, model, reached, air, wet, q, rng)
+                plan = IkPlan(request.step, q, grasp, tried=len(reasons) + 1, air=q_air,
+                              wet=q_wet, kept_turn=keep_turn and any(wet))
                 if not _carried_free(request, plan, models, over_jumps=False):
                     # the object itself meets the kitchen on this proposal (cup seed 1:
                     # lowered under the stream, it crossed the sink's rim 1 mm off); the
                     # next may not
                     why = "the held object collides while it is carried"
+                elif not _kept_out(_stream_model(request, request.bodies, grasp.width, models),
+                                   plan.q, plan.air, plan.wet, over_jumps=False):
+                    why = "rinsed, the held object passes under the stream again"
                 elif (joined := _join_jumps(request, plan, models, rng)) is not None:
                     logger.info("follow: proposal %s taken (%d tried), turn in the water %s",
                                 proposal.variant, plan.tried,
@@ -459,22 +470,24 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
                   tried=len(reasons))
 
 
-def _fill_in(models: _Models, model, poses: list, air: list, q: np.ndarray, rng,
-             depth: int = FILL_DEPTH) -> tuple[np.ndarray, tuple]:
+def _fill_in(models: _Models, model, poses: list, air: list, wet: list, q: np.ndarray, rng,
+             depth: int = FILL_DEPTH) -> tuple[np.ndarray, tuple, tuple]:
     """The follow's configurations with the tcp pose halfway between two added wherever the
     straight joint segment between their answers collides: each answer is clear, the way
     between them need not be (the path planner's fine check refused the home bowl's carry
     there). `poses` are the tcp poses the answers reach, so the halfway pose between two of
     them is a whole pose, turned as they are. It is solved from the step's start, and each
     half is split again, `depth` times at most; a step still colliding then is left for the
-    fine check to refuse. Steps that are clear are not touched. Returns (q, air)."""
-    out_q, out_air = [np.asarray(q[0])], [air[0]]
+    fine check to refuse. Steps that are clear are not touched. Returns (q, air, wet): an
+    added configuration is in the air (in the water) where both ends of its step are."""
+    out_q, out_air, out_wet = [np.asarray(q[0])], [air[0]], [wet[0]]
     for k in range(1, len(q)):
         steps = _split(models, model, poses[k - 1], poses[k], np.asarray(q[k - 1]),
                        np.asarray(q[k]), air[k - 1] and air[k], rng, depth)
         out_q += [c for c, _ in steps[:-1]] + [np.asarray(q[k])]
         out_air += [a for _, a in steps[:-1]] + [air[k]]
-    return np.asarray(out_q), tuple(out_air)
+        out_wet += [wet[k - 1] and wet[k]] * (len(steps) - 1) + [wet[k]]
+    return np.asarray(out_q), tuple(out_air), tuple(out_wet)
 
 
 def _split(models: _Models, model, X_a, X_b, q_a, q_b, air: bool, rng,
@@ -581,6 +594,11 @@ def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) 
     if request.kind == "follow" and not _carried_free(request, plan, models):
         return JointPath(**message, failure=f"motion planning: the held object collides "
                          f"while it is carried ({request.label})")
+    if request.kind == "follow" and not _kept_out(
+            _stream_model(request, request.bodies, plan.grasp.width, models), plan.q,
+            plan.air, plan.wet):
+        return JointPath(**message, failure=f"motion planning: rinsed, the held object passes "
+                         f"under the stream again ({request.label})")
     if request.kind == "move" and request.q_goal is not None:
         # away from where the fingertips rested, with every padding as usual
         home = rrt_connect(models.get(request.bodies, request.touching, opening), path[-1],
@@ -595,23 +613,30 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
     """The follow's configurations with every jump over MAX_JUMP replaced by an RRT-Connect
     path, planned with the object in the hand (in the air, where such jumps happen)."""
     held = models.get(request.bodies, request.touching, plan.grasp.width)
-    q, air = [np.asarray(plan.q[0])], [plan.air[0] if plan.air else True]
+    # once the rinsed object is out of the stream, the joins keep it out
+    stream = _stream_model(request, request.bodies, plan.grasp.width, models)
+    wet = plan.wet or (False,) * len(plan.q)
+    out = _out_of_stream(stream, plan.q, plan.air, wet)
+    q, air, q_wet = [np.asarray(plan.q[0])], [plan.air[0] if plan.air else True], [wet[0]]
     joined = []
     for k in range(1, len(plan.q)):
         a, b = np.asarray(plan.q[k - 1]), np.asarray(plan.q[k])
         if np.max(np.abs(b - a)) > MAX_JUMP:
-            link = rrt_connect(held, a, b, rng=rng)
+            link = rrt_connect(stream if out is not None and k - 1 >= out else held, a, b,
+                               rng=rng)
             if link is None:
                 return None
             q += list(link[1:-1])
             air += [True] * (len(link) - 2)
+            q_wet += [wet[k - 1] and wet[k]] * (len(link) - 2)
             joined.append(f"{k} ({len(link) - 2} added)")
         q.append(b)
         air.append(plan.air[k] if k < len(plan.air) else True)
+        q_wet.append(wet[k])
     if joined:  # a join leaves the demonstrated path: where, when a run is traced
         logger.info("follow: RRT-Connect joins the branch changes before configurations %s "
                     "of %d", ", ".join(joined), len(plan.q))
-    return replace(plan, q=np.asarray(q), air=tuple(air))
+    return replace(plan, q=np.asarray(q), air=tuple(air), wet=tuple(q_wet))
 
 
 def _carried_free(request, plan: IkPlan, models: _Models, over_jumps: bool = True) -> bool:
@@ -621,6 +646,36 @@ def _carried_free(request, plan: IkPlan, models: _Models, over_jumps: bool = Tru
     the object in the hand, their straight segments are not the way the arm goes."""
     held = models.get(request.bodies, request.touching, plan.grasp.width)
     return _held_free(held, plan.q, plan.air, over_jumps)
+
+
+def _stream_model(request, bodies: tuple, width: float, models: _Models):
+    """The planning model of `bodies` (a held object among them) with the request's running
+    stream; None where the request has none."""
+    if request.stream is None:
+        return None
+    return models.get((*bodies, request.stream), (), max(width, 0.0))
+
+
+def _out_of_stream(stream, q, air, wet) -> int | None:
+    """The first of configurations `q` after the last in the water (`wet`) whose held
+    object, in the air, is out of the stream in planning model `stream`; None where there is
+    no stream, no configuration in the water, or none out of the stream after it."""
+    if stream is None or not any(wet):
+        return None
+    last = max(k for k, w in enumerate(wet) if w)
+    return next((k for k in range(last + 1, len(q)) if air[k] and stream.config_free(q[k])),
+                None)
+
+
+def _kept_out(stream, q, air, wet, over_jumps: bool = True) -> bool:
+    """Once out of the stream after its rinse (`_out_of_stream`), the held object stays out
+    of it, and clear of the kitchen, wherever it is in the air (`_held_free` in the model
+    `stream`): bowl seed 4 was emptied, then carried under the running water again on the
+    way to the rack, and set down holding 0.19 l."""
+    out = _out_of_stream(stream, q, air, wet)
+    if out is None:
+        return True
+    return _held_free(stream, np.asarray(q)[out:], tuple(air)[out:], over_jumps)
 
 
 def _held_free(held, q, air, over_jumps: bool = True) -> bool:

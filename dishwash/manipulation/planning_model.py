@@ -17,6 +17,8 @@ all agree):
   (they touch by design).
 - The bodies named in `touching` and the hand and fingers: the grasp pose is meant to touch the
   object being grasped. The arm links are still checked against it.
+- A world body that is `held_only` (the running stream) and the arm, the hand and the fingers:
+  only a held object is checked against it.
 
 The finger joints are not planned: they are held at `opening / 2` each. Planning configurations
 are the seven arm joints (`q7`); the checker works on the plant's full q, made by `full_q`.
@@ -229,6 +231,9 @@ def _validate(bodies: Sequence[MeshBody], opening: float, padding: float,
     for b in bodies:
         if b.parent not in PARENTS:
             raise ValueError(f"MeshBody {b.name!r}: parent {b.parent!r}; valid: {PARENTS}")
+        if b.held_only and b.parent != "world":
+            raise ValueError(f"MeshBody {b.name!r}: held_only, but its parent is {b.parent!r}; "
+                             "only a world body can be")
         if not b.parts:
             raise ValueError(f"MeshBody {b.name!r}: no convex parts")
         if names.count(b.name) > 1:
@@ -305,6 +310,13 @@ def build_planning_model(*, X_WBase: RigidTransform, bodies: Sequence[MeshBody],
     grasped = [r for r in added["world"] if r.name() in touching]
     if grasped:
         declaration.ExcludeBetween(geometries(*grasped), geometries(hand_body, *fingers))
+    held_only = {b.name for b in bodies if b.held_only}
+    if held_only:
+        held = {r.index() for r in added["hand"]}
+        declaration.ExcludeBetween(
+            geometries(*(r for r in added["world"] if r.name() in held_only)),
+            geometries(*(plant.get_body(i) for m in (fr3, hand)
+                         for i in plant.GetBodyIndices(m) if i not in held)))
     builder.scene_graph().collision_filter_manager().Apply(declaration)
     diagram = builder.Build()
 
