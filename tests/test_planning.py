@@ -7,6 +7,7 @@ reach the planner.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -113,6 +114,9 @@ def test_model_rejects_bad_bodies(parts_dir, wall):
         build_planning_model(X_WBase=BASE, bodies=[wall], touching=["bowl"])
     with pytest.raises(ValueError, match="opening"):
         build_planning_model(X_WBase=BASE, bodies=[], opening=0.2)
+    with pytest.raises(ValueError, match="'a': held_only, but its parent is 'hand'"):
+        build_planning_model(X_WBase=BASE, bodies=[MeshBody("a", (part,), parent="hand",
+                                                            held_only=True)])
 
 
 def test_model_of_fifty_parts_builds_fast(parts_dir, free_model):
@@ -142,15 +146,20 @@ def test_held_object_is_carried(parts_dir, free_model):
     block = MeshBody("block", (box_around(parts_dir, "block", tip + [0, 0, -0.02], [0.12] * 3),))
     robot_only = build_planning_model(X_WBase=BASE, bodies=[block])
     carrying = build_planning_model(X_WBase=BASE, bodies=[block, held])
-    held_only = build_planning_model(X_WBase=BASE, bodies=[held])
+    held_alone = build_planning_model(X_WBase=BASE, bodies=[held])
     assert robot_only.config_free(Q_READY)
-    assert held_only.config_free(Q_READY)
+    assert held_alone.config_free(Q_READY)
     assert carrying.checker.IsCollisionFilteredBetween(
         carrying.body("tray"), carrying.plant.GetBodyByName("fr3_leftfinger"))
     assert not carrying.config_free(Q_READY)
     assert carrying.clearance(Q_READY) < 0.0
     # it moves with the hand: turned away from the block, the box is clear
     assert carrying.config_free(Q_LEFT)
+    # a block only a held object keeps clear of (the running stream): the box meets it,
+    # the robot does not
+    stream = replace(block, held_only=True)
+    assert build_planning_model(X_WBase=BASE, bodies=[stream]).config_free(Q_READY)
+    assert not build_planning_model(X_WBase=BASE, bodies=[stream, held]).config_free(Q_READY)
 
 
 def test_fingers_may_rest_on_a_counter_with_their_own_padding(parts_dir, free_model):
