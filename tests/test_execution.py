@@ -496,9 +496,10 @@ def test_once_rinsed_a_carry_back_under_the_stream_is_refused(box_scene, tmp_pat
 def test_a_branch_change_rrt_cannot_join_gives_way_to_the_next_proposal(box_scene,
                                                                          monkeypatch, caplog):
     """Each proposal's carry swings the first joint by 1.2 rad (a branch change): the IK
-    joins it by RRT-Connect before taking the proposal, so a join that fails on the first
-    proposal (bowl seed 1, stop 14: the whole step failed) gives way to the second; the plan
-    then has no jump left for the path planner. When no join is found the follow fails."""
+    solves them all (none does better) and joins them by RRT-Connect in turn before taking
+    one, so a join that fails on the first proposal (bowl seed 1, stop 14: the whole step
+    failed) gives way to the second; the plan then has no jump left for the path planner.
+    When no join is found the follow fails."""
     import dishwash.manipulation.motion as motion
 
     root, cube, X_WO = box_scene
@@ -523,7 +524,7 @@ def test_a_branch_change_rrt_cannot_join_gives_way_to_the_next_proposal(box_scen
     monkeypatch.setattr(motion, "rrt_connect", first_fails)
     with caplog.at_level("INFO", logger="dishwash.manipulation.motion"):
         plan = plan_ik(follow, proposals, models, np.random.default_rng(0))
-    assert plan.failure is None and plan.tried == 2 and len(calls) == 2
+    assert plan.failure is None and plan.tried == len(proposals) and len(calls) == 2
     added = len(plan.q) - 2  # the join is logged: where, and what it added
     assert f"branch changes before configurations 1 ({added} added) of 2" in caplog.text
     assert np.abs(np.diff(plan.q, axis=0)).max() <= MAX_JUMP
@@ -532,6 +533,38 @@ def test_a_branch_change_rrt_cannot_join_gives_way_to_the_next_proposal(box_scen
     monkeypatch.setattr(motion, "rrt_connect", lambda *args, **kw: None)
     plan = plan_ik(follow, proposals, models, np.random.default_rng(0))
     assert "no path joins" in plan.failure and plan.tried == len(proposals)
+
+
+def test_the_carry_with_the_fewest_branch_changes_is_taken(box_scene, monkeypatch):
+    """The first proposal's carry swings the first joint by 1.2 rad (a branch change, which
+    RRT-Connect would join off the demonstrated path), the third's by 0.2 rad: the third
+    is taken, as it is, without a join; the solving stops there."""
+    import dishwash.manipulation.motion as motion
+
+    root, cube, X_WO = box_scene
+    models = _Models(RigidTransform())
+    grasp = grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[0]
+    up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
+    poses = (KeyPose(0.0, up), KeyPose(1.0, up))
+    proposals = propose(list(poses), "z", tilt=False)
+    assert len(proposals) >= 4
+    a = Q_READY + np.eye(7)[0] * 0.6
+    ends = iter([a - np.eye(7)[0] * 1.2, a - np.eye(7)[0] * 1.3, a - np.eye(7)[0] * 0.2])
+    solved = []
+
+    def follow_ik(models, model, *args, **kw):
+        b = next(ends)
+        solved.append(b)
+        return np.array([a, b]), "", [model.X_WG(a), model.X_WG(b)]
+
+    monkeypatch.setattr(motion, "_follow_ik", follow_ik)
+    monkeypatch.setattr(motion, "rrt_connect", lambda *args, **kw: pytest.fail("joined"))
+    held = MeshBody("cube", (str(root / "cube.obj"),), grasp.X_OG.inverse(), "hand")
+    follow = PlanRequest(step=2, kind="follow", q_start=a, bodies=(held,), poses=poses,
+                         grasps=(grasp,), label="carry")
+    plan = plan_ik(follow, proposals, models, np.random.default_rng(0))
+    assert plan.failure is None and plan.tried == 3 and len(solved) == 3
+    np.testing.assert_array_equal(plan.q, [a, solved[2]])
 
 
 def _tiny_policy(tmp_path) -> tuple[dict, object]:

@@ -7,8 +7,9 @@ if it also carries the object along the whole maintained contact that follows (c
 few of its key poses, then along all of it as the follow solves it), so the robot does not
 pick up a bowl it then cannot rinse. A follow
 solves IK along the object's key poses in the hand and joins the arm's branch changes by
-RRT-Connect with the object in the hand; a proposal whose carry collides or whose join fails
-gives way to the next. RrtConnectPlanner links the step's start
+RRT-Connect with the object in the hand; a proposal whose carry collides gives way to the
+next, and of those whose carry is clear the one with the fewest branch changes is joined
+first (the next if its join fails). RrtConnectPlanner links the step's start
 configuration to the IK solutions by RRT-Connect where they are not already joined, and
 checks every segment at fine resolution. Either reports a motion planning failure when no
 proposal works.
@@ -429,11 +430,18 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
     # none does, it turns freely: the stream may then miss part of its wall, but it is rinsed.
     in_water = axis is not None and any("water" in k.touching for p in proposals
                                         for k in p.poses)
+    tried = 0
     for keep_turn in (True, False) if in_water else (False,):
         if in_water and not keep_turn:
             logger.info("follow: no proposal lets the bowl keep its turn in the water (%d "
                         "tried; first: %s); its turn is free", len(reasons), reasons[0])
+        # (branch changes, order, proposal, plan) of the carries that are clear, joined
+        # fewest branch changes first: each is an RRT-Connect detour off the demonstrated
+        # path (bowl seed 8: eleven, 547 configurations added to 129, where the pour's
+        # scaled turn had none)
+        clear = []
         for proposal in proposals:
+            tried += 1
             X_OG = proposal.grip().multiply(grasp.X_OG)
             poses, air, wet = _dense(proposal.poses, X_OG)
             poses = _sliding(poses, poses[0], grasp.push)
@@ -445,8 +453,8 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
             if q is not None:
                 # between the poses reached (turned about the free axis as the IK chose)
                 q, q_air, q_wet = _fill_in(models, model, reached, air, wet, q, rng)
-                plan = IkPlan(request.step, q, grasp, tried=len(reasons) + 1, air=q_air,
-                              wet=q_wet, kept_turn=keep_turn and any(wet))
+                plan = IkPlan(request.step, q, grasp, tried=tried, air=q_air, wet=q_wet,
+                              kept_turn=keep_turn and any(wet))
                 if not _carried_free(request, plan, models, over_jumps=False):
                     # the object itself meets the kitchen on this proposal (cup seed 1:
                     # lowered under the stream, it crossed the sink's rim 1 mm off); the
@@ -455,19 +463,29 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
                 elif not _kept_out(_stream_model(request, request.bodies, grasp.width, models),
                                    plan.q, plan.air, plan.wet, over_jumps=False):
                     why = "rinsed, the held object passes under the stream again"
-                elif (joined := _join_jumps(request, plan, models, rng)) is not None:
-                    logger.info("follow: proposal %s taken (%d tried), turn in the water %s",
-                                proposal.variant, plan.tried,
-                                "kept" if plan.kept_turn else "free")
-                    return joined
                 else:
-                    # bowl seed 1 (stop 14): RRT-Connect found no way, bowl in hand, over one
-                    # of the branch changes; joined after the choice, it failed the whole step
-                    why = "no path joins the carried path where the arm changes branch"
+                    clear.append((_branch_changes(plan.q), len(clear), proposal, plan))
+                    if clear[-1][0] == 0:
+                        break  # nothing to join: no other can do better
+                    continue
             reasons.append(why)
+        for changes, _, proposal, plan in sorted(clear, key=lambda c: c[:2]):
+            if (joined := _join_jumps(request, plan, models, rng)) is not None:
+                logger.info("follow: proposal %s taken (%d tried, %d clear, %d branch "
+                            "changes), turn in the water %s", proposal.variant, tried,
+                            len(clear), changes, "kept" if plan.kept_turn else "free")
+                return replace(joined, tried=tried)
+            # bowl seed 1 (stop 14): RRT-Connect found no way, bowl in hand, over one of
+            # the branch changes; joined after the choice, it failed the whole step
+            reasons.append("no path joins the carried path where the arm changes branch")
     return IkPlan(request.step, failure="motion planning: no proposal carries the object "
-                  f"({len(reasons)} tried; first: {reasons[0] if reasons else 'none'})",
-                  tried=len(reasons))
+                  f"({tried} tried; first: {reasons[0] if reasons else 'none'})",
+                  tried=tried)
+
+
+def _branch_changes(q) -> int:
+    """How many steps of configurations `q` jump more than MAX_JUMP (`_join_jumps`)."""
+    return int(np.sum(np.max(np.abs(np.diff(np.asarray(q), axis=0)), axis=1) > MAX_JUMP))
 
 
 def _fill_in(models: _Models, model, poses: list, air: list, wet: list, q: np.ndarray, rng,
