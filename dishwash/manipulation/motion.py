@@ -301,8 +301,8 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                           carry=(proposal.variant, q_carry) if q_carry is not None else ())
     counts = Counter(r.split(" at ")[0] if r.startswith("carrying") else r for r in reasons)
     why = "; ".join(f"{n}× {r}" for r, n in counts.most_common(3)) or "no proposal"
-    return IkPlan(request.step, failure=f"motion planning: no proposal reaches {request.label} "
-                  f"({tried} tried: {why})", tried=tried)
+    return IkPlan(request.step, failure="motion planning: no proposal lets the arm "
+                  f"{request.label} ({tried} tried: {why})", tried=tried)
 
 
 def _sliding(tcp_poses: list, X_start: RigidTransform, push: bool) -> list:
