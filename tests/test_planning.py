@@ -199,6 +199,29 @@ def test_ik_reaches_a_reachable_pose(free_model):
     assert not result.q.flags.writeable
 
 
+def test_ik_goes_on_from_the_next_guess_when_a_solve_throws(free_model, monkeypatch,
+                                                             caplog):
+    """FCL's distance query may throw inside SNOPT (cup seed 6: GJK between two of the arm's
+    capsules); that guess has no answer, the next is tried, and the pose is reached."""
+    import dishwash.manipulation.planning as planning
+
+    real, calls = planning.Solve, []
+
+    def first_throws(*args, **kw):
+        calls.append(1)
+        if len(calls) == 1:
+            raise RuntimeError("Exception while evaluating SNOPT costs and constraints: "
+                               "'Error with configuration\n  Original error message: ...")
+        return real(*args, **kw)
+
+    monkeypatch.setattr(planning, "Solve", first_throws)
+    X = free_model.X_WG(Q_KNOWN)
+    with caplog.at_level("WARNING", logger="dishwash.manipulation.planning"):
+        result = solve_ik(free_model, X, Q_READY, rng=np.random.default_rng(0))
+    assert result.success and result.attempts >= 2
+    assert "the solve from one guess threw (Exception while evaluating SNOPT" in caplog.text
+
+
 @pytest.mark.parametrize("where, reason", [
     (RigidTransform([2.0, 0.0, 0.5]), "beyond reach"),
     (RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.0, 0.0, 1.45]), "unreachable"),

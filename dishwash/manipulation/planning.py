@@ -133,8 +133,16 @@ class _IkProblem:
 
     def solve(self, q_guess: np.ndarray) -> tuple[bool, np.ndarray | None]:
         """(solver success, the arm configuration it ended at, clipped to the limits, or None
-        if not finite). An unconverged answer may still pass `_check`."""
-        result = Solve(self.prog, self.model.full_q(q_guess), self._options)
+        if not finite). An unconverged answer may still pass `_check`. Where the distance
+        query throws while SNOPT evaluates the constraints (FCL's GJK between two capsules
+        of the arm, cup seed 6: "The origin is outside of the polytope by 5.9e-13"), this
+        guess has no answer (False, None) and the next is tried."""
+        try:
+            result = Solve(self.prog, self.model.full_q(q_guess), self._options)
+        except RuntimeError as e:
+            logger.warning("IK: the solve from one guess threw (%s); trying the next",
+                           str(e).splitlines()[0][:200])
+            return False, None
         q = self.model.arm_q(result.GetSolution(self._q))
         if not np.all(np.isfinite(q)):
             return False, None
