@@ -567,6 +567,45 @@ def test_the_carry_with_the_fewest_branch_changes_is_taken(box_scene, monkeypatc
     np.testing.assert_array_equal(plan.q, [a, solved[2]])
 
 
+def _distance_to(model, q, name: str) -> float:
+    """The signed distance (m) from the robot at q to the MeshBody `name`."""
+    context = model.checker.UpdatePositions(model.full_q(q))
+    query = model.plant.get_geometry_query_input_port().Eval(context)
+    inspector = query.inspector()
+    body = model.body(name)
+    return min(p.distance for p in query.ComputeSignedDistancePairwiseClosestPoints(1.0)
+               if body in (model.plant.GetBodyFromFrameId(inspector.GetFrameId(p.id_A)),
+                           model.plant.GetBodyFromFrameId(inspector.GetFrameId(p.id_B))))
+
+
+@pytest.mark.parametrize("depth, backs_out", [(0.001, True), (0.01, False)])
+def test_a_retreat_backs_out_of_a_shallow_contact_it_starts_in(tmp_path, depth, backs_out):
+    """The hand lets go with a fingertip 1 mm inside a slab's reconstruction (bowl seed 10:
+    0.6 mm into the rack's, and no path left from there): the retreat backs out along its
+    approach, and the rest of the path is checked as usual. 1 cm inside, it does not."""
+    models = _Models(RigidTransform())
+    free = models.get((), (), 0.06)
+    X = free.X_WG(Q_READY)
+    assert X.rotation().col(2)[2] < -0.5  # the approach points down: the retreat goes up
+    slab = _box_body(tmp_path, "slab", [0.3, 0.3, 0.02], X.translation() - [0.0, 0.0, 0.1])
+    gap = _distance_to(models.get((slab,), (), 0.06), Q_READY, "slab")  # the fingertips'
+    slab = _box_body(tmp_path, "slab2", [0.3, 0.3, 0.02],
+                     X.translation() - [0.0, 0.0, 0.1 - gap - depth])
+    model = models.get((slab,), (), 0.06)
+    assert _distance_to(model, Q_READY, "slab2") == pytest.approx(-depth, abs=5e-4)
+    request = PlanRequest(step=3, kind="move", q_start=Q_READY, bodies=(slab,), opening=0.06,
+                          retreat=0.08, label="retreat")
+    rng = np.random.default_rng(0)
+    plan = plan_ik(request, [], models, rng)
+    assert plan.failure is None and model.config_free(plan.q[0])
+    path = plan_path(request, plan, models, rng)
+    if backs_out:
+        assert path.failure is None
+        np.testing.assert_array_equal(path.waypoints, [Q_READY, plan.q[0]])
+    else:
+        assert path.failure == "motion planning: no path to retreat"
+
+
 def _tiny_policy(tmp_path) -> tuple[dict, object]:
     mesh = trimesh.creation.box([0.05, 0.05, 0.05])
     for name in ("bowl", "outlet"):

@@ -31,7 +31,7 @@ from dishwash.learning.waypoints import interpolate
 from dishwash.manipulation.grasps import SUPPORT_PRESS, Grasp
 from dishwash.manipulation.messages import MeshBody, StepMemo, step_key
 from dishwash.manipulation.planning import rrt_connect, solve_ik_path
-from dishwash.manipulation.planning_model import build_planning_model
+from dishwash.manipulation.planning_model import build_planning_model, densify
 from dishwash.manipulation.retiming import JointPath
 
 logger = logging.getLogger(__name__)
@@ -41,6 +41,9 @@ MAX_TRIES = 60  # (proposal, grasp) pairs tried for one reach
 GRASPS_PER_PROPOSAL = 4  # the best grasps tried with each proposal
 MAX_JUMP = 0.5  # rad between successive IK answers of a carried path before RRT joins them
 FILL_DEPTH = 3  # halvings of a carried step whose joint segment collides (_fill_in)
+# m a retreat may start inside the reconstructed kitchen, and back out along its approach
+# (`_backs_out`): the fingers let go where the dish stands, on the support's reconstruction
+BACK_OUT_DEPTH = 0.005
 PADDING = 0.003  # m kept between the robot and the reconstructed kitchen
 # m: the fingers' padding to the reconstructed kitchen while they pinch a flat dish from the
 # counter (Grasp.support): their tips aim SUPPORT_PRESS below its top, and the pads' spheres
@@ -594,18 +597,26 @@ def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) 
     strict = models.get(request.bodies, (), opening) if request.kind == "reach" else model
     path = [np.asarray(request.q_start)]
     first = q[0]
+    checked = 0  # the path is checked at fine resolution from here
     if not strict.edge_free(request.q_start, first):
-        link = rrt_connect(strict, request.q_start, first, rng=rng)
-        if link is None:
-            return JointPath(**message, failure=f"motion planning: no path to {request.label}")
-        path += list(link[1:])
+        if request.kind == "move" and _backs_out(strict, request.q_start, first):
+            # bowl seed 10: let go on the rack, the opened finger was 0.6 mm inside the
+            # rack's reconstruction, and no path left from there; it backs out as it came in
+            path.append(first)
+            checked = 1
+        else:
+            link = rrt_connect(strict, request.q_start, first, rng=rng)
+            if link is None:
+                return JointPath(**message,
+                                 failure=f"motion planning: no path to {request.label}")
+            path += list(link[1:])
     else:
         path.append(first)
     last = len(path)  # up to the pre-grasp, checked against everything
     path += list(q[1:])
     if request.kind != "reach":
         last = len(path)
-    if not strict.path_free(np.asarray(path[:last])) or not model.path_free(
+    if not strict.path_free(np.asarray(path[checked:last])) or not model.path_free(
             np.asarray(path[max(0, last - 1):])):
         return JointPath(**message, failure=f"motion planning: the path to {request.label} "
                          "collides when checked at fine resolution")
@@ -625,6 +636,18 @@ def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) 
             return JointPath(**message, failure="motion planning: no path home")
         path += list(home[1:])
     return JointPath(**message, waypoints=np.asarray(path))
+
+
+def _backs_out(model, q_a, q_b, step: float = 0.01) -> bool:
+    """The straight joint segment from q_a, in collision in `model` by at most BACK_OUT_DEPTH
+    (the hand where it let go, a fingertip just inside the support's reconstruction), to
+    q_b leaves the collision and stays out of it: its samples `step` rad apart are in
+    collision only in a run at its start."""
+    if model.config_free(q_a) or model.clearance(q_a) < -BACK_OUT_DEPTH:
+        return False
+    free = [model.config_free(q) for q in densify(np.array([q_a, q_b]), step)]
+    out = next((k for k, f in enumerate(free) if f), None)
+    return out is not None and all(free[out:])
 
 
 def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
