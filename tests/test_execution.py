@@ -493,6 +493,18 @@ def test_once_rinsed_a_carry_back_under_the_stream_is_refused(box_scene, tmp_pat
             assert plan.tried == len(proposals)
 
 
+def _held_up(box_scene) -> tuple:
+    """The cube held 15 cm above its table, still there a second later: (models, grasp, the
+    two key poses, their proposals (turns about z), the held cube's MeshBody)."""
+    root, cube, X_WO = box_scene
+    grasp = grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[0]
+    up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
+    poses = (KeyPose(0.0, up), KeyPose(1.0, up))
+    held = MeshBody("cube", (str(root / "cube.obj"),), grasp.X_OG.inverse(), "hand")
+    return (_Models(RigidTransform()), grasp, poses, propose(list(poses), "z", tilt=False),
+            held)
+
+
 def test_a_branch_change_rrt_cannot_join_gives_way_to_the_next_proposal(box_scene,
                                                                          monkeypatch, caplog):
     """Each proposal's carry swings the first joint by 1.2 rad (a branch change): the IK
@@ -502,12 +514,7 @@ def test_a_branch_change_rrt_cannot_join_gives_way_to_the_next_proposal(box_scen
     When no join is found the follow fails."""
     import dishwash.manipulation.motion as motion
 
-    root, cube, X_WO = box_scene
-    models = _Models(RigidTransform())
-    grasp = grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[0]
-    up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
-    poses = (KeyPose(0.0, up), KeyPose(1.0, up))
-    proposals = propose(list(poses), "z", tilt=False)
+    models, grasp, poses, proposals, held = _held_up(box_scene)
     assert len(proposals) >= 2
     a, b = Q_READY + np.eye(7)[0] * 0.6, Q_READY - np.eye(7)[0] * 0.6
     monkeypatch.setattr(motion, "_follow_ik", lambda models, model, *args, **kw: (
@@ -518,7 +525,6 @@ def test_a_branch_change_rrt_cannot_join_gives_way_to_the_next_proposal(box_scen
         calls.append(1)
         return None if len(calls) == 1 else real(model, q_a, q_b, **kw)
 
-    held = MeshBody("cube", (str(root / "cube.obj"),), grasp.X_OG.inverse(), "hand")
     follow = PlanRequest(step=2, kind="follow", q_start=a, bodies=(held,), poses=poses,
                          grasps=(grasp,), label="carry")
     monkeypatch.setattr(motion, "rrt_connect", first_fails)
@@ -541,12 +547,7 @@ def test_the_carry_with_the_fewest_branch_changes_is_taken(box_scene, monkeypatc
     is taken, as it is, without a join; the solving stops there."""
     import dishwash.manipulation.motion as motion
 
-    root, cube, X_WO = box_scene
-    models = _Models(RigidTransform())
-    grasp = grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[0]
-    up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
-    poses = (KeyPose(0.0, up), KeyPose(1.0, up))
-    proposals = propose(list(poses), "z", tilt=False)
+    models, grasp, poses, proposals, held = _held_up(box_scene)
     assert len(proposals) >= 4
     a = Q_READY + np.eye(7)[0] * 0.6
     ends = iter([a - np.eye(7)[0] * 1.2, a - np.eye(7)[0] * 1.3, a - np.eye(7)[0] * 0.2])
@@ -559,7 +560,6 @@ def test_the_carry_with_the_fewest_branch_changes_is_taken(box_scene, monkeypatc
 
     monkeypatch.setattr(motion, "_follow_ik", follow_ik)
     monkeypatch.setattr(motion, "rrt_connect", lambda *args, **kw: pytest.fail("joined"))
-    held = MeshBody("cube", (str(root / "cube.obj"),), grasp.X_OG.inverse(), "hand")
     follow = PlanRequest(step=2, kind="follow", q_start=a, bodies=(held,), poses=poses,
                          grasps=(grasp,), label="carry")
     plan = plan_ik(follow, proposals, models, np.random.default_rng(0))
