@@ -392,7 +392,7 @@ def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None,
     psi = None
 
     def off_branch(r) -> bool:
-        return not r.success or np.max(np.abs(r.q[0] - previous)) > MAX_JUMP
+        return not r.success or _jumps(previous, r.q[0])
 
     for i, X in enumerate(poses):
         turn = None
@@ -438,10 +438,10 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
         if in_water and not keep_turn:
             logger.info("follow: no proposal lets the bowl keep its turn in the water (%d "
                         "tried; first: %s); its turn is free", len(reasons), reasons[0])
-        # (branch changes, order, proposal, plan) of the carries that are clear, joined
-        # fewest branch changes first: each is an RRT-Connect detour off the demonstrated
-        # path (bowl seed 8: eleven, 547 configurations added to 129, where the pour's
-        # scaled turn had none)
+        # (branch changes, proposal, plan) of the carries that are clear, joined fewest
+        # branch changes first, in proposal order among equals: each is an RRT-Connect
+        # detour off the demonstrated path (bowl seed 8: eleven, 547 configurations added
+        # to 129, where the pour's scaled turn had none)
         clear = []
         for proposal in proposals:
             tried += 1
@@ -467,12 +467,12 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
                                    plan.q, plan.air, plan.wet, over_jumps=False):
                     why = "rinsed, the held object passes under the stream again"
                 else:
-                    clear.append((_branch_changes(plan.q), len(clear), proposal, plan))
+                    clear.append((_branch_changes(plan.q), proposal, plan))
                     if clear[-1][0] == 0:
                         break  # nothing to join: no other can do better
                     continue
             reasons.append(why)
-        for changes, _, proposal, plan in sorted(clear, key=lambda c: c[:2]):
+        for changes, proposal, plan in sorted(clear, key=lambda c: c[0]):  # stable
             if (joined := _join_jumps(request, plan, models, rng)) is not None:
                 logger.info("follow: proposal %s taken (%d tried, %d clear, %d branch "
                             "changes), turn in the water %s", proposal.variant, tried,
@@ -486,9 +486,15 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
                   tried=tried)
 
 
+def _jumps(q_a, q_b) -> bool:
+    """From q_a to q_b some joint moves more than MAX_JUMP: a branch change of the arm, which
+    `_join_jumps` joins by RRT-Connect."""
+    return bool(np.max(np.abs(np.asarray(q_b) - np.asarray(q_a))) > MAX_JUMP)
+
+
 def _branch_changes(q) -> int:
-    """How many steps of configurations `q` jump more than MAX_JUMP (`_join_jumps`)."""
-    return int(np.sum(np.max(np.abs(np.diff(np.asarray(q), axis=0)), axis=1) > MAX_JUMP))
+    """How many steps of configurations `q` jump (`_jumps`)."""
+    return sum(_jumps(a, b) for a, b in zip(q[:-1], q[1:], strict=True))
 
 
 def _fill_in(models: _Models, model, poses: list, air: list, wet: list, q: np.ndarray, rng,
@@ -662,7 +668,7 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
     joined = []
     for k in range(1, len(plan.q)):
         a, b = np.asarray(plan.q[k - 1]), np.asarray(plan.q[k])
-        if np.max(np.abs(b - a)) > MAX_JUMP:
+        if _jumps(a, b):
             link = rrt_connect(stream if out is not None and k - 1 >= out else held, a, b,
                                rng=rng)
             if link is None:
@@ -724,7 +730,7 @@ def _held_free(held, q, air, over_jumps: bool = True) -> bool:
     configurations `q` in the `air`, each checked along its straight segments."""
     q = np.asarray(q)
     cut = [k for k in range(1, len(q)) if not air[k] or not air[k - 1]
-           or (not over_jumps and np.max(np.abs(q[k] - q[k - 1])) > MAX_JUMP)]
+           or (not over_jumps and _jumps(q[k - 1], q[k]))]
     runs = np.split(np.arange(len(q)), cut)
     return all(held.path_free(q[run]) for run in runs if len(run) and air[run[0]])
 
