@@ -246,8 +246,9 @@ def test_in_the_water_a_bowl_keeps_its_turn_and_the_stream_goes_round_its_wall()
         p_W = R.multiply(p_O)
         keys.append(KeyPose(float(k), RigidTransform(R, [*(stream - p_W[:2]), 0.4 - p_W[2]]),
                             ("water",)))
-    poses, _, wet = _dense(keys, X_OG)
-    assert all(wet)
+    poses, _, wet, times = _dense(keys, X_OG)
+    assert all(wet) and times[0] == 0.0 and times[-1] == 29.0
+    assert np.all(np.diff(times) >= 0)
     X_GO = X_OG.inverse()
     free_axis = (X_GO.translation(), X_GO.rotation().col(2))
     rng = np.random.default_rng(0)
@@ -296,14 +297,15 @@ def test_a_carried_step_whose_segment_collides_is_split(tmp_path):
     poses = [free.X_WG(a), free.X_WG(b)]
     assert model.config_free(a) and model.config_free(b)
     assert not model.path_free(np.array([a, b]))
-    q, air, wet = _fill_in(models, model, poses, [True, True], [False, False],
-                           np.array([a, b]), np.random.default_rng(0))
-    assert len(q) > 2 and len(air) == len(q) == len(wet) and not any(wet)
+    q, air, wet, times = _fill_in(models, model, poses, [True, True], [False, False],
+                                  [1.0, 2.0], np.array([a, b]), np.random.default_rng(0))
+    assert len(q) > 2 and len(air) == len(q) == len(wet) == len(times) and not any(wet)
+    assert times[0] == 1.0 and times[-1] == 2.0 and np.all(np.diff(times) > 0)
     np.testing.assert_array_equal(q[0], a)
     np.testing.assert_array_equal(q[-1], b)
     assert model.path_free(q)
-    same, _, _ = _fill_in(models, free, poses, [True, True], [False, False],
-                          np.array([a, b]), np.random.default_rng(0))
+    same, _, _, _ = _fill_in(models, free, poses, [True, True], [False, False], [1.0, 2.0],
+                             np.array([a, b]), np.random.default_rng(0))
     np.testing.assert_array_equal(same, [a, b])
 
 

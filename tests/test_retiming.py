@@ -117,6 +117,40 @@ def test_min_duration_stretches_uniformly_to_exactly_that():
     assert shorter.duration == pytest.approx(fastest.duration, rel=1e-12)
 
 
+def test_a_paced_path_is_followed_nowhere_faster_than_its_pace():
+    """A demonstrated rinse (cup seeds 8 and 10, stop 20): the sweep between two waypoints took
+    the demonstration 6 s, the rest of the path 0.2 s. Stretched uniformly to the whole 6.4 s,
+    the retimed path crossed the sweep in under a second; paced, it takes the 6 s there (at
+    the margin), runs the rest within the limits, and the stretch to min_duration still
+    applies on top."""
+    waypoints = random_waypoints(3, n=5)
+    pace = [0.0, 0.1, 6.1, 6.3, 6.4]
+    path = path_through(waypoints)
+    uniform = retime(path, velocity_limits=V, acceleration_limits=A, min_duration=6.4)
+    paced = retime(path_through(waypoints, pace), velocity_limits=V, acceleration_limits=A,
+                   paced=True)
+    assert paced.trajectory.rows() == 7
+    assert_within_limits(paced)
+
+    def crossing(retimed: Retimed) -> float:
+        """Seconds from the second waypoint to the third (by the path's own parameter)."""
+        t = np.linspace(0.0, retimed.duration, 40001)
+        q = retimed.trajectory.vector_values(t).T
+        near = [int(np.argmin(np.linalg.norm(q - w, axis=1))) for w in waypoints[1:3]]
+        return float(t[near[1]] - t[near[0]])
+
+    assert crossing(uniform) < 0.5 * (pace[2] - pace[1])
+    assert crossing(paced) >= (pace[2] - pace[1]) * 0.99
+    assert crossing(paced) <= (pace[2] - pace[1]) / MARGIN * 1.05
+    np.testing.assert_allclose(paced.trajectory.value(paced.duration).ravel(), waypoints[-1],
+                               atol=1e-9)
+    longer = retime(path_through(waypoints, pace), velocity_limits=V, acceleration_limits=A,
+                    paced=True, min_duration=2 * paced.duration)
+    assert longer.duration == pytest.approx(2 * paced.duration, rel=1e-12)
+    out = eval_retimer(JointPath(step=1, waypoints=waypoints, pace=pace))
+    assert out.duration == pytest.approx(paced.duration, rel=1e-9)
+
+
 def test_path_through_is_smooth_stays_within_the_joint_limits_and_drops_duplicates():
     waypoints = random_waypoints(11, n=6, inner=0.98)
     path = path_through(waypoints)
@@ -265,6 +299,10 @@ def test_retime_validates_its_arguments():
         retime(path, velocity_limits=V, acceleration_limits=A, min_duration=-1.0)
     with pytest.raises(ValueError, match="waypoints"):
         JointPath(waypoints=np.zeros((3, 6)))
+    with pytest.raises(ValueError, match="pace must have one"):
+        JointPath(waypoints=np.zeros((3, 7)), pace=[0.0, 1.0])
+    with pytest.raises(ValueError, match="pace must not decrease"):
+        JointPath(waypoints=np.zeros((3, 7)), pace=[0.0, 2.0, 1.0])
 
 
 def eval_retimer(path: JointPath) -> TimedTrajectory:

@@ -75,6 +75,7 @@ class IkPlan:
     tried: int = 0
     air: tuple = ()  # for a follow: which of the configurations hold the object in the air
     wet: tuple = ()  # and which hold it in the water
+    times: tuple = ()  # and the demonstration's time at each (the follow's pace)
     # for a reach: the carry it checked, (variant, q): the proposal's (tilt, scale, drop)
     # and the configurations along its dense poses, for the follow to start from
     carry: tuple = ()
@@ -266,7 +267,7 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                 # then the whole way, as the follow will solve it: from the grasp, each
                 # pose seeded from the last (a few separate poses can each be reachable
                 # while no one arm motion passes through them all)
-                dense, air, wet = _dense(proposal.poses, X_OG)
+                dense, air, wet, times = _dense(proposal.poses, X_OG)
                 dense, dry = _sliding(dense, X_WG, grasp.push), _dry(air, wet)
                 q_carry, why, reached = _follow_ik(models, carry, dense, r.q[-1], rng,
                                                    free_axis=axis, wet=wet, X_OG=X_OG,
@@ -282,8 +283,8 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                 # the fork's model did not; the follow refused it after the pinch).
                 if not grasp.push:
                     in_hand = (*carry_bodies, _in_hand(request, X_OG))
-                    q_in, air_in, wet_in = _fill_in(models, carry, reached, air, wet, q_carry,
-                                                    rng)
+                    q_in, air_in, wet_in, _ = _fill_in(models, carry, reached, air, wet,
+                                                       times, q_carry, rng)
                     if not _held_free(models.get(in_hand, (), max(grasp.width, 0.0)), q_in,
                                       air_in, over_jumps=False):
                         reasons.append("carrying: with the object in the hand, the carry "
@@ -320,9 +321,9 @@ def _sliding(tcp_poses: list, X_start: RigidTransform, push: bool) -> list:
 def _dense(key_poses, X_OG: RigidTransform, step: float = 0.03, turn: float = 0.15):
     """The tcp poses along the object's key poses, with poses interpolated between them so
     that no two follow each other more than `step` m or `turn` rad apart (IK seeded from
-    the last answer then stays on one branch), which of them are in the air and which in
-    the water."""
-    out, air, wet = [], [], []
+    the last answer then stays on one branch), which of them are in the air, which in the
+    water, and the demonstration's time at each."""
+    out, air, wet, times = [], [], [], []
     for k, (a, b) in enumerate(zip(key_poses[:-1], key_poses[1:], strict=True)):
         d = np.linalg.norm(b.X_WO.translation() - a.X_WO.translation())
         angle = a.X_WO.rotation().InvertAndCompose(b.X_WO.rotation()).ToAngleAxis().angle()
@@ -332,15 +333,18 @@ def _dense(key_poses, X_OG: RigidTransform, step: float = 0.03, turn: float = 0.
             air.append("environment" not in a.touching or (i > 0 and "environment" not in
                                                            b.touching))
             wet.append("water" in a.touching and (i == 0 or "water" in b.touching))
+            times.append(a.time + (b.time - a.time) * i / n)
         if k == len(key_poses) - 2:
             out.append(b.X_WO.multiply(X_OG))
             air.append("environment" not in b.touching)
             wet.append("water" in b.touching)
+            times.append(b.time)
     if len(key_poses) == 1:
         out = [key_poses[0].X_WO.multiply(X_OG)]
         air, wet = ["environment" not in key_poses[0].touching], ["water" in
                                                                   key_poses[0].touching]
-    return out, air, wet
+        times = [key_poses[0].time]
+    return out, air, wet, times
 
 
 def _dry(air: list, wet: list) -> list:
@@ -446,7 +450,7 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
         for proposal in proposals:
             tried += 1
             X_OG = proposal.grip().multiply(grasp.X_OG)
-            poses, air, wet = _dense(proposal.poses, X_OG)
+            poses, air, wet, times = _dense(proposal.poses, X_OG)
             poses = _sliding(poses, poses[0], grasp.push)
             seeds = q_checked if (proposal.variant == checked and q_checked is not None
                                   and len(q_checked) == len(poses)) else None
@@ -455,9 +459,10 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
                                          _dry(air, wet))
             if q is not None:
                 # between the poses reached (turned about the free axis as the IK chose)
-                q, q_air, q_wet = _fill_in(models, model, reached, air, wet, q, rng)
+                q, q_air, q_wet, q_times = _fill_in(models, model, reached, air, wet, times, q,
+                                                    rng)
                 plan = IkPlan(request.step, q, grasp, tried=tried, air=q_air, wet=q_wet,
-                              kept_turn=keep_turn and any(wet))
+                              times=q_times, kept_turn=keep_turn and any(wet))
                 if not _carried_free(request, plan, models, over_jumps=False):
                     # the object itself meets the kitchen on this proposal (cup seed 1:
                     # lowered under the stream, it crossed the sink's rim 1 mm off); the
@@ -497,24 +502,27 @@ def _branch_changes(q) -> int:
     return sum(_jumps(a, b) for a, b in zip(q[:-1], q[1:], strict=True))
 
 
-def _fill_in(models: _Models, model, poses: list, air: list, wet: list, q: np.ndarray, rng,
-             depth: int = FILL_DEPTH) -> tuple[np.ndarray, tuple, tuple]:
+def _fill_in(models: _Models, model, poses: list, air: list, wet: list, times: list,
+             q: np.ndarray, rng, depth: int = FILL_DEPTH) -> tuple[np.ndarray, tuple, tuple,
+                                                                    tuple]:
     """The follow's configurations with the tcp pose halfway between two added wherever the
     straight joint segment between their answers collides: each answer is clear, the way
     between them need not be (the path planner's fine check refused the home bowl's carry
     there). `poses` are the tcp poses the answers reach, so the halfway pose between two of
     them is a whole pose, turned as they are. It is solved from the step's start, and each
     half is split again, `depth` times at most; a step still colliding then is left for the
-    fine check to refuse. Steps that are clear are not touched. Returns (q, air, wet): an
-    added configuration is in the air (in the water) where both ends of its step are."""
-    out_q, out_air, out_wet = [np.asarray(q[0])], [air[0]], [wet[0]]
+    fine check to refuse. Steps that are clear are not touched. Returns (q, air, wet, times):
+    an added configuration is in the air (in the water) where both ends of its step are, at
+    times evenly between theirs."""
+    out_q, out_air, out_wet, out_times = [np.asarray(q[0])], [air[0]], [wet[0]], [times[0]]
     for k in range(1, len(q)):
         steps = _split(models, model, poses[k - 1], poses[k], np.asarray(q[k - 1]),
                        np.asarray(q[k]), air[k - 1] and air[k], rng, depth)
         out_q += [c for c, _ in steps[:-1]] + [np.asarray(q[k])]
         out_air += [a for _, a in steps[:-1]] + [air[k]]
         out_wet += [wet[k - 1] and wet[k]] * (len(steps) - 1) + [wet[k]]
-    return np.asarray(out_q), tuple(out_air), tuple(out_wet)
+        out_times += list(np.linspace(times[k - 1], times[k], len(steps) + 1)[1:])
+    return np.asarray(out_q), tuple(out_air), tuple(out_wet), tuple(out_times)
 
 
 def _split(models: _Models, model, X_a, X_b, q_a, q_b, air: bool, rng,
@@ -641,6 +649,10 @@ def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) 
         if home is None:
             return JointPath(**message, failure="motion planning: no path home")
         path += list(home[1:])
+    if request.kind == "follow" and plan.times:
+        # the demonstration's pace: from the start to the first configuration, none
+        lead = len(path) - (len(q) - 1)
+        message["pace"] = np.concatenate([[plan.times[0]] * lead, plan.times[1:]])
     return JointPath(**message, waypoints=np.asarray(path))
 
 
@@ -664,7 +676,9 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
     stream = _stream_model(request, request.bodies, plan.grasp.width, models)
     wet = plan.wet or (False,) * len(plan.q)
     out = _out_of_stream(stream, plan.q, plan.air, wet)
+    times = plan.times or (0.0,) * len(plan.q)
     q, air, q_wet = [np.asarray(plan.q[0])], [plan.air[0] if plan.air else True], [wet[0]]
+    q_times = [times[0]]
     joined = []
     for k in range(1, len(plan.q)):
         a, b = np.asarray(plan.q[k - 1]), np.asarray(plan.q[k])
@@ -676,14 +690,17 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
             q += list(link[1:-1])
             air += [True] * (len(link) - 2)
             q_wet += [wet[k - 1] and wet[k]] * (len(link) - 2)
+            q_times += list(np.linspace(times[k - 1], times[k], len(link))[1:-1])
             joined.append(f"{k} ({len(link) - 2} added)")
         q.append(b)
         air.append(plan.air[k] if k < len(plan.air) else True)
         q_wet.append(wet[k])
+        q_times.append(times[k])
     if joined:  # a join leaves the demonstrated path: where, when a run is traced
         logger.info("follow: RRT-Connect joins the branch changes before configurations %s "
                     "of %d", ", ".join(joined), len(plan.q))
-    return replace(plan, q=np.asarray(q), air=tuple(air), wet=tuple(q_wet))
+    return replace(plan, q=np.asarray(q), air=tuple(air), wet=tuple(q_wet),
+                   times=tuple(q_times))
 
 
 def _carried_free(request, plan: IkPlan, models: _Models, over_jumps: bool = True) -> bool:

@@ -5,6 +5,10 @@
 makes such a path through joint waypoints. `ToppraRetimer` does both inside a Diagram: a
 `JointPath` in, a `TimedTrajectory` out.
 
+A path may carry a pace: the demonstration's time at each waypoint. A maintained contact
+is then followed nowhere faster than it was demonstrated (a rinse's sweep, sped up where
+the rest of the carry is slow, left dirt: see `retime`).
+
 Toppra's profile is bang-bang: it rides the limits it is given. It is therefore given the limits
 scaled by `margin` (0.95), and the result is checked by dense sampling against the true limits
 (and slowed uniformly if the check finds an excess that Toppra's grid missed). Its acceleration
@@ -54,6 +58,9 @@ _STILL_TOLERANCE = 1e-12  # rad: a path (or piece) that moves less than this doe
 # |q''| = 1300 rad/rad^2: Toppra found no solution on any grid, and the smoothstep it fell
 # back to took 1822 s for bowl seed 1's 25 s carry
 _MIN_STEP = 0.005
+#: 1/s²: how fast the pace (demonstrated seconds per second) may change; loose, since only
+#: its bound of 1 matters
+PACE_ACCELERATION = 1e3
 
 
 class RetimingError(ValueError):
@@ -88,6 +95,9 @@ class JointPath:
     force: float = 40.0
     failure: str | None = None
     carrying: bool = False  # the hand holds an object in the air (its load is taken out)
+    # s: the demonstration's time at each waypoint (non-decreasing), for a maintained
+    # contact: no stretch of the path is followed faster than it was shown (`retime`)
+    pace: np.ndarray | None = None
 
     def __post_init__(self):
         waypoints = np.array(self.waypoints, dtype=float, ndmin=2)
@@ -100,9 +110,18 @@ class JointPath:
             raise ValueError(f"JointPath.min_duration must be >= 0, got {self.min_duration}")
         waypoints.flags.writeable = False
         object.__setattr__(self, "waypoints", waypoints)
+        if self.pace is not None:
+            pace = np.array(self.pace, dtype=float)
+            if pace.shape != (len(waypoints),) or not np.all(np.isfinite(pace)):
+                raise ValueError(f"JointPath.pace must have one finite time per waypoint "
+                                 f"({len(waypoints)}), got shape {np.shape(self.pace)}")
+            if np.any(np.diff(pace) < 0):
+                raise ValueError("JointPath.pace must not decrease")
+            pace.flags.writeable = False
+            object.__setattr__(self, "pace", pace)
 
 
-def path_through(waypoints: np.ndarray) -> PiecewisePolynomial:
+def path_through(waypoints: np.ndarray, pace=None) -> PiecewisePolynomial:
     """A smooth (C1) path through joint waypoints (N x dof), parameterized by cumulative
     joint-space distance (rad), with zero tangents at both ends.
 
@@ -112,27 +131,35 @@ def path_through(waypoints: np.ndarray) -> PiecewisePolynomial:
     waypoints). It still leaves the straight segments between waypoints. Two waypoints give the
     straight line between them; of three or more, those within _MIN_STEP of the last one kept
     are dropped (the ends are kept); a single waypoint (or only duplicates) gives a path of
-    length zero over [0, 1], which `retime` holds still."""
+    length zero over [0, 1], which `retime` holds still.
+
+    `pace` (one time per waypoint, non-decreasing) is added as the path's last row, for
+    `retime(..., paced=True)`; the parameterization is the joints' distance alone, and the
+    pace, shape-preserving too, never decreases along it."""
     q = np.array(waypoints, dtype=float, ndmin=2)
     if q.ndim != 2 or len(q) == 0 or not np.all(np.isfinite(q)):
         raise ValueError(f"waypoints must be a finite N x dof array (N >= 1), got shape "
                          f"{np.shape(waypoints)}")
-    q = q[np.concatenate([[True], np.linalg.norm(np.diff(q, axis=0), axis=1)
-                          > _STILL_TOLERANCE])]
+    rows = q if pace is None else np.column_stack([q, np.asarray(pace, dtype=float)])
+    moved = np.concatenate([[True], np.linalg.norm(np.diff(q, axis=0), axis=1)
+                            > _STILL_TOLERANCE])
+    q, rows = q[moved], rows[moved]
     if len(q) > 2:
-        q = _thinned(q, _MIN_STEP)
+        kept = _kept(q, _MIN_STEP)
+        q, rows = q[kept], rows[kept]
     if len(q) == 1:
-        return PiecewisePolynomial.FirstOrderHold([0.0, 1.0], np.column_stack([q[0], q[0]]))
+        return PiecewisePolynomial.FirstOrderHold([0.0, 1.0],
+                                                  np.column_stack([rows[0], rows[0]]))
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
     if len(q) == 2:
-        return PiecewisePolynomial.CubicHermite(s, q.T, np.zeros_like(q.T))
-    return PiecewisePolynomial.CubicShapePreserving(s, q.T, zero_end_point_derivatives=True)
+        return PiecewisePolynomial.CubicHermite(s, rows.T, np.zeros_like(rows.T))
+    return PiecewisePolynomial.CubicShapePreserving(s, rows.T, zero_end_point_derivatives=True)
 
 
 def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
            min_duration: float = 0.0, margin: float = MARGIN,
            uniform_grids: tuple[int, ...] = UNIFORM_GRIDS,
-           smooth_fallback: bool = True) -> Retimed:
+           smooth_fallback: bool = True, paced: bool = False) -> Retimed:
     """The fastest traversal of `path` (q(s), one row per joint, over any interval of s) that
     starts and ends at rest and keeps |dq/dt| <= velocity_limits and |d²q/dt²| <=
     acceleration_limits (scalars or one per joint), stretched uniformly in time to
@@ -146,10 +173,16 @@ def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
     checked against the limits between grid points and slowed uniformly if it exceeds them.
     If no grid gives a solution, each piece follows a quintic smoothstep in time, as slow as
     the limits need (`_smoothstep`), unless `smooth_fallback` is False: then it raises
-    RetimingError."""
-    dof = path.rows()
+    RetimingError.
+
+    `paced`: the path's last row is a pace (`path_through`), the demonstration's time along
+    it, limited like a joint to a speed of 1: no stretch is followed faster than it was
+    shown. The trajectory returned has the joints' rows only."""
+    dof = path.rows() - int(paced)
     v_max = _limits(velocity_limits, dof, "velocity_limits")
     a_max = _limits(acceleration_limits, dof, "acceleration_limits")
+    if paced:
+        v_max, a_max = np.append(v_max, 1.0), np.append(a_max, PACE_ACCELERATION)
     if path.cols() != 1:
         raise ValueError(f"path must be a column trajectory, got {path.rows()}x{path.cols()}")
     if not (np.isfinite(min_duration) and min_duration >= 0):
@@ -159,7 +192,7 @@ def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
     pieces = [p for p in _pieces(path) if _moves(p)]
     if not pieces:
         duration = max(min_duration, HOLD_DURATION)
-        q = path.value(path.start_time())
+        q = path.value(path.start_time())[:dof]
         return Retimed(PiecewisePolynomial.ZeroOrderHold([0.0, duration], np.hstack([q, q])),
                        duration, "none", 0.0)
     grids = ["default", *(f"uniform-{n}" for n in uniform_grids)]
@@ -176,7 +209,9 @@ def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
         logger.info("Toppra found no solution on any grid; a smoothstep in time instead")
         grid = "smoothstep"
         scalings = [_smoothstep(p, margin * v_max, margin * a_max) for p in pieces]
-    excess = max(_limit_excess(p, s, v_max, a_max) for p, s in zip(pieces, scalings, strict=True))
+    # the pace is met at Toppra's grid points: it is a pace, not a limit of the arm's
+    excess = max(_limit_excess(p.Block(0, 0, dof, 1) if paced else p, s, v_max[:dof],
+                               a_max[:dof]) for p, s in zip(pieces, scalings, strict=True))
     time_scaling = _concatenate(scalings)
     if excess > 1.0:
         logger.info("Toppra's %s-grid solution exceeds the limits by a factor %.4f between "
@@ -185,7 +220,8 @@ def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
     optimal = time_scaling.end_time()
     if optimal < min_duration:
         time_scaling.ScaleTime(min_duration / optimal)
-    trajectory = PathParameterizedTrajectory(path, time_scaling)
+    joints = path.Block(0, 0, dof, 1) if paced else path
+    trajectory = PathParameterizedTrajectory(joints, time_scaling)
     return Retimed(trajectory, time_scaling.end_time(), grid, optimal)
 
 
@@ -269,8 +305,15 @@ def _gridpoints(piece: Trajectory, grid: str) -> np.ndarray:
 
 def _thinned(points: np.ndarray, tolerance: float) -> np.ndarray:
     """The points in order (N, or N x dof: grid points or waypoints) without each one within
-    `tolerance` (Euclidean) of the last one kept; the first and the last are kept, the last
-    in place of the one before it if those two are that close."""
+    `tolerance` (Euclidean) of the last one kept (`_kept`)."""
+    points = np.asarray(points, dtype=float)
+    return points[_kept(points, tolerance)]
+
+
+def _kept(points: np.ndarray, tolerance: float) -> list[int]:
+    """The indices of the points `_thinned` keeps: in order, each more than `tolerance` from
+    the last one kept; the first and the last are kept, the last in place of the one before
+    it if those two are that close."""
     points = np.asarray(points, dtype=float)
     flat = points.reshape(len(points), -1)
     kept = [0]
@@ -282,7 +325,7 @@ def _thinned(points: np.ndarray, tolerance: float) -> np.ndarray:
             kept[-1] = len(points) - 1
         else:
             kept.append(len(points) - 1)
-    return points[kept]
+    return kept
 
 
 def _solve(pieces: list[Trajectory], grid: str, v_max: np.ndarray,
@@ -394,7 +437,7 @@ class ToppraRetimer(LeafSystem):
     def _calc(self, context, output) -> None:
         path = self._path_port.Eval(context)
         key = (path.step, path.start_time, path.failure, path.min_duration,
-               path.waypoints.tobytes())
+               path.waypoints.tobytes(), None if path.pace is None else path.pace.tobytes())
         output.set_value(self._memo.get(key, lambda: retime_joint_path(
             path, velocity_limits=self._v_max, acceleration_limits=self._a_max,
             margin=self._margin)))
@@ -422,9 +465,11 @@ def retime_joint_path(path: JointPath, *, velocity_limits, acceleration_limits,
     if path.failure is not None:
         return TimedTrajectory(**message, failure=path.failure)
     try:
-        retimed = retime(path_through(path.waypoints), velocity_limits=velocity_limits,
+        retimed = retime(path_through(path.waypoints, path.pace),
+                         velocity_limits=velocity_limits,
                          acceleration_limits=acceleration_limits,
-                         min_duration=path.min_duration, margin=margin)
+                         min_duration=path.min_duration, margin=margin,
+                         paced=path.pace is not None)
     except RetimingError as e:
         logger.warning("step %d: %s", path.step, e)
         return TimedTrajectory(**message, failure=f"retiming: {e}")
