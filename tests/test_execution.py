@@ -488,7 +488,12 @@ def test_once_rinsed_a_carry_back_under_the_stream_is_refused(box_scene, tmp_pat
         plan = plan_ik(follow, proposals, models, np.random.default_rng(1))
         if free:
             assert plan.failure is None and any(plan.wet) and not plan.wet[-1]
-            assert plan_path(follow, plan, models, np.random.default_rng(2)).failure is None
+            path = plan_path(follow, plan, models, np.random.default_rng(2))
+            assert path.failure is None
+            # paced by the key poses' times, from the first to the last
+            assert path.pace is not None and len(path.pace) == len(path.waypoints)
+            assert path.pace[0] == 0.0 and path.pace[-1] == 2.0
+            assert np.all(np.diff(path.pace) >= 0) and 1.0 in path.pace
         else:
             assert plan.failure is not None
             assert "passes under the stream again" in plan.failure
