@@ -211,7 +211,7 @@ def test_ik_reaches_a_grasp_and_reports_an_unreachable_one(box_scene):
                           touching=("cube",), poses=poses, grasps=grasps, label="reach")
     rng = np.random.default_rng(0)
     plan = plan_ik(request, propose(list(poses), "none"), models, rng)
-    assert plan.failure is None and plan.q.shape == (3, 7)
+    assert plan.failure is None and plan.q.shape == (4, 7)  # above, pre-grasp, halfway, grasp
     path = plan_path(request, plan, models, rng)
     assert path.failure is None
     np.testing.assert_allclose(path.waypoints[0], Q_READY)

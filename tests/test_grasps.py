@@ -9,6 +9,7 @@ import trimesh
 from pydrake.math import RigidTransform, RotationMatrix
 
 from dishwash.manipulation.grasps import (
+    ABOVE,
     ANTIPODAL,
     APPROACH,
     FINGER_CLEARANCE,
@@ -239,13 +240,18 @@ def test_pre_grasp_backs_off_along_the_approach():
                                atol=1e-12)
 
 
-def test_pinch_approach_ends_at_the_grasp(grasped):
+def test_pinch_approach_comes_down_from_above_and_ends_at_the_grasp(grasped):
+    """From ABOVE the pre-grasp pose (world up), to it, then down the approach axis."""
     g = grasped[2][0]
     X_WG = X_WO_UPRIGHT.multiply(g.X_OG)
     path = g.approach(X_WG)
-    np.testing.assert_allclose(path[0].GetAsMatrix4(), pre_grasp(X_WG).GetAsMatrix4())
+    assert g.clear_poses == 2 and len(path) == 4
+    np.testing.assert_allclose(path[0].translation(),
+                               pre_grasp(X_WG).translation() + [0.0, 0.0, ABOVE], atol=1e-12)
+    np.testing.assert_allclose(path[1].GetAsMatrix4(), pre_grasp(X_WG).GetAsMatrix4())
     np.testing.assert_allclose(path[-1].GetAsMatrix4(), X_WG.GetAsMatrix4())
-    for X in path:  # straight down the approach axis, never turning
+    np.testing.assert_allclose(path[0].rotation().matrix(), X_WG.rotation().matrix())
+    for X in path[1:]:  # straight down the approach axis, never turning
         np.testing.assert_allclose(X.rotation().matrix(), X_WG.rotation().matrix())
         off = X_WG.translation() - X.translation()
         np.testing.assert_allclose(off, (off @ X_WG.rotation().col(2)) *

@@ -29,6 +29,12 @@ from dishwash.world.fr3 import FINGER_JOINTS, HAND_MAX_OPENING, HAND_URDF
 MAX_WIDTH = HAND_MAX_OPENING - 0.015  # m: what the open hand closes on with room to spare
 ANTIPODAL = np.cos(np.radians(35.0))  # the normals within 35 degrees of the closing axis
 APPROACH = 0.06  # m: the fingers slide in from this far back
+# m: a pinch's hand comes first to this far above its pre-grasp pose (straight up in the
+# world), then down onto it, so the way from elsewhere passes well above the object. Cup
+# seeds 3 and 7 (stop 20): the straight joint path to the pre-grasp, whose fingertips are
+# 4 mm above the cup's modelled rim, set a finger on the real rim in passing; the rim held
+# the hand up until it closed on nothing.
+ABOVE = 0.06
 FINGER_CLEARANCE = 0.003  # m between the open fingers and the mesh while they slide in
 TIP = 0.02  # m from the tcp to the fingertips along the approach
 TIP_HEIGHT = 0.035  # m above the object's base the fingertips should stay
@@ -67,12 +73,21 @@ class Grasp:
         closed."""
         return 0.0 if self.push else approach_opening(self.width)
 
+    @property
+    def clear_poses(self) -> int:
+        """How many of `approach`'s poses, from the first, keep clear of the object (up to
+        and with the pre-grasp pose); after them the fingers may touch it."""
+        return 1 if self.push else 2
+
     def approach(self, X_WG: RigidTransform) -> list[RigidTransform]:
-        """The tcp poses that bring the hand in, ending at X_WG: for a pinch, down the
-        approach axis; for a push, down the approach axis backed off from the surface,
-        then onto it."""
+        """The tcp poses that bring the hand in, ending at X_WG: for a pinch, from ABOVE
+        its pre-grasp pose, then down the approach axis; for a push, down the approach
+        axis backed off from the surface, then onto it. The first `clear_poses` keep clear
+        of the object itself."""
         if not self.push:
-            return [pre_grasp(X_WG), pre_grasp(X_WG, APPROACH / 2), X_WG]
+            pre = pre_grasp(X_WG)
+            return [RigidTransform(pre.rotation(), pre.translation() + [0.0, 0.0, ABOVE]), pre,
+                    pre_grasp(X_WG, APPROACH / 2), X_WG]
         off = X_WG.multiply(RigidTransform(-(PRESS + 2 * FINGER_CLEARANCE)
                                            * np.asarray(self.push_face, float)))
         return [pre_grasp(off), off, X_WG]

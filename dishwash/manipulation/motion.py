@@ -241,8 +241,9 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                 continue
             r = replace(r, q=np.asarray(r.q)[::-1])
             strict = models.get(request.bodies, (), grasp.opening)
-            if not strict.config_free(r.q[0]):  # the coarse convex parts cap a bowl's opening,
-                reasons.append("the approach meets the object")  # so only before it
+            # the coarse convex parts cap a bowl's opening, so only before it
+            if not all(strict.config_free(q) for q in r.q[:grasp.clear_poses]):
+                reasons.append("the approach meets the object")
                 continue
             if not reach_model.path_free(r.q):  # as the path planner will check it
                 reasons.append("the approach collides between its poses")
@@ -628,7 +629,9 @@ def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) 
         path.append(first)
     last = len(path)  # up to the pre-grasp, checked against everything
     path += list(q[1:])
-    if request.kind != "reach":
+    if request.kind == "reach":
+        last += plan.grasp.clear_poses - 1
+    else:
         last = len(path)
     if not strict.path_free(np.asarray(path[checked:last])) or not model.path_free(
             np.asarray(path[max(0, last - 1):])):
