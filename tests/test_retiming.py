@@ -4,7 +4,7 @@ import sys
 import numpy as np
 import pytest
 from pydrake.multibody.optimization import CalcGridPointsOptions, Toppra
-from pydrake.trajectories import PiecewisePolynomial
+from pydrake.trajectories import PathParameterizedTrajectory, PiecewisePolynomial
 
 from dishwash.manipulation import retiming
 from dishwash.manipulation.messages import TimedTrajectory
@@ -299,6 +299,10 @@ def test_retime_validates_its_arguments():
         retime(path, velocity_limits=V, acceleration_limits=A, min_duration=-1.0)
     with pytest.raises(ValueError, match="waypoints"):
         JointPath(waypoints=np.zeros((3, 6)))
+    with pytest.raises(ValueError, match="paced path must be a PiecewisePolynomial"):
+        retime(PathParameterizedTrajectory(path, PiecewisePolynomial.FirstOrderHold(
+            [0.0, 1.0], [[path.start_time(), path.end_time()]])), velocity_limits=V,
+            acceleration_limits=A, paced=True)
     with pytest.raises(ValueError, match="pace must have one"):
         JointPath(waypoints=np.zeros((3, 7)), pace=[0.0, 1.0])
     with pytest.raises(ValueError, match="pace must not decrease"):

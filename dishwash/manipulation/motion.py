@@ -679,7 +679,7 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
     stream = _stream_model(request, request.bodies, plan.grasp.width, models)
     wet = plan.wet or (False,) * len(plan.q)
     out = _out_of_stream(stream, plan.q, plan.air, wet)
-    times = plan.times or (0.0,) * len(plan.q)
+    times = plan.times or (0.0,) * len(plan.q)  # a plan without them gets none (below)
     q, air, q_wet = [np.asarray(plan.q[0])], [plan.air[0] if plan.air else True], [wet[0]]
     q_times = [times[0]]
     joined = []
@@ -703,7 +703,7 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
         logger.info("follow: RRT-Connect joins the branch changes before configurations %s "
                     "of %d", ", ".join(joined), len(plan.q))
     return replace(plan, q=np.asarray(q), air=tuple(air), wet=tuple(q_wet),
-                   times=tuple(q_times))
+                   times=tuple(q_times) if plan.times else ())
 
 
 def _carried_free(request, plan: IkPlan, models: _Models, over_jumps: bool = True) -> bool:

@@ -175,9 +175,12 @@ def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
     the limits need (`_smoothstep`), unless `smooth_fallback` is False: then it raises
     RetimingError.
 
-    `paced`: the path's last row is a pace (`path_through`), the demonstration's time along
-    it, limited like a joint to a speed of 1: no stretch is followed faster than it was
-    shown. The trajectory returned has the joints' rows only."""
+    `paced`: the path (a PiecewisePolynomial) has a pace as its last row (`path_through`),
+    the demonstration's time along it, limited like a joint to a speed of 1 (times
+    `margin`): no stretch is followed more quickly than it was shown. The trajectory
+    returned has the joints' rows only."""
+    if paced and not isinstance(path, PiecewisePolynomial):
+        raise ValueError("a paced path must be a PiecewisePolynomial (path_through)")
     dof = path.rows() - int(paced)
     v_max = _limits(velocity_limits, dof, "velocity_limits")
     a_max = _limits(acceleration_limits, dof, "acceleration_limits")
