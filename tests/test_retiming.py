@@ -119,10 +119,10 @@ def test_min_duration_stretches_uniformly_to_exactly_that():
 
 def test_a_paced_path_is_followed_nowhere_faster_than_its_pace():
     """A demonstrated rinse (cup seeds 8 and 10, stop 20): the sweep between two waypoints took
-    the demonstration 6 s, the rest of the path 0.2 s. Stretched uniformly to the whole 6.4 s,
-    the retimed path crossed the sweep in under a second; paced, it takes the 6 s there (at
-    the margin), runs the rest within the limits, and the stretch to min_duration still
-    applies on top."""
+    the demonstration 6 s, the rest of the path 0.4 s. Stretched uniformly to the whole 6.4 s,
+    the retimed path crosses the sweep in less than half its time; paced, it takes the 6 s
+    there (up to 6 s / MARGIN), runs the rest within the limits, and the stretch to
+    min_duration still applies on top."""
     waypoints = random_waypoints(3, n=5)
     pace = [0.0, 0.1, 6.1, 6.3, 6.4]
     path = path_through(waypoints)
