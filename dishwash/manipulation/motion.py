@@ -519,11 +519,19 @@ def _fill_in(models: _Models, model, poses: list, air: list, wet: list, times: l
     for k in range(1, len(q)):
         steps = _split(models, model, poses[k - 1], poses[k], np.asarray(q[k - 1]),
                        np.asarray(q[k]), air[k - 1] and air[k], rng, depth)
+        added_wet, added_times = _between(wet, times, k, len(steps) - 1)
         out_q += [c for c, _ in steps[:-1]] + [np.asarray(q[k])]
         out_air += [a for _, a in steps[:-1]] + [air[k]]
-        out_wet += [wet[k - 1] and wet[k]] * (len(steps) - 1) + [wet[k]]
-        out_times += list(np.linspace(times[k - 1], times[k], len(steps) + 1)[1:])
+        out_wet += added_wet + [wet[k]]
+        out_times += added_times + [times[k]]
     return np.asarray(out_q), tuple(out_air), tuple(out_wet), tuple(out_times)
+
+
+def _between(wet, times, k: int, n: int) -> tuple[list, list]:
+    """The water flags and times of `n` configurations added between configurations k - 1
+    and k (`_fill_in`, `_join_jumps`): in the water where both ends are, at times evenly
+    between theirs."""
+    return [wet[k - 1] and wet[k]] * n, list(np.linspace(times[k - 1], times[k], n + 2)[1:-1])
 
 
 def _split(models: _Models, model, X_a, X_b, q_a, q_b, air: bool, rng,
@@ -690,10 +698,11 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
                                rng=rng)
             if link is None:
                 return None
+            added_wet, added_times = _between(wet, times, k, len(link) - 2)
             q += list(link[1:-1])
             air += [True] * (len(link) - 2)
-            q_wet += [wet[k - 1] and wet[k]] * (len(link) - 2)
-            q_times += list(np.linspace(times[k - 1], times[k], len(link))[1:-1])
+            q_wet += added_wet
+            q_times += added_times
             joined.append(f"{k} ({len(link) - 2} added)")
         q.append(b)
         air.append(plan.air[k] if k < len(plan.air) else True)
