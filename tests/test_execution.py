@@ -704,6 +704,42 @@ def test_a_failure_with_the_dish_in_the_hand_lets_go_before_backing_out(tmp_path
     assert p.phase == "retreat" and p.request.kind == "move"
 
 
+def test_the_hand_lets_go_a_little_wider_than_what_it_closed_on(tmp_path):
+    """Opened as wide as it came in, a finger beside a cup's wall pressed on the handle and
+    the retreat lifted the cup by it: the hand lets go RELEASE_SPARE wider than it closed,
+    never wider than it came in, and keeps that opening backing out."""
+    from dishwash.manipulation.execution import RELEASE_SPARE
+
+    policy, root = _tiny_policy(tmp_path)
+    policy["primitives"].append({**policy["primitives"][0], "start": 2.0, "end": 3.0})
+    executor = PolicyExecutor(policy, root, q_home=Q_READY, work_dir=tmp_path / "work")
+    context = executor.CreateDefaultContext()
+    executor.GetInputPort("fr3.position_measured").FixValue(context, Q_READY)
+    hand = executor.GetInputPort("hand.state_measured").FixValue(context, [0.034, 0.0])
+    grasp = grasps_at(trimesh.creation.box([0.05, 0.05, 0.05]), [0.025, 0, 0.0],
+                      RigidTransform())[0]
+    assert grasp.opening > 0.034 + RELEASE_SPARE
+    # closing measures what the hand holds (here the next primitive is not a maintained
+    # contact, so the executor lets go at once and recovers)
+    p = executor._next(context, Progress(primitive=0, phase="close", step=3, grasp=grasp),
+                       1.0, Q_READY)
+    assert p.held == pytest.approx(0.034)
+    assert p.phase == "recover" and p.request.opening == pytest.approx(0.034 + RELEASE_SPARE)
+    # at the end of a maintained contact
+    p = executor._next(context, Progress(primitive=0, phase="follow", step=4, grasp=grasp,
+                                         held=0.034), 1.0, Q_READY)
+    assert p.phase == "open" and p.request.kind == "hold"
+    assert p.request.opening == pytest.approx(0.034 + RELEASE_SPARE)
+    p = executor._next(context, p, 1.5, Q_READY)
+    assert p.phase == "retreat" and p.request.kind == "move"
+    assert p.request.opening == pytest.approx(0.034 + RELEASE_SPARE)
+    # a wide dish: no wider than the hand came in
+    hand.GetMutableData().set_value([grasp.opening - 0.002, 0.0])
+    p = executor._next(context, Progress(primitive=0, phase="follow", step=4, grasp=grasp,
+                                         held=grasp.opening - 0.002), 1.0, Q_READY)
+    assert p.request.opening == pytest.approx(grasp.opening)
+
+
 def test_the_support_is_the_top_of_the_parts_under_the_dish(tmp_path):
     """The counter's convex parts under a fork (their tops 3-5 mm proud of it, as the
     reconstruction leaves them) and a sink wall beside it 5 cm lower: the support is the

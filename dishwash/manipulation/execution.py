@@ -69,6 +69,11 @@ GRASPS_PER_LOCATION = 12
 PUSHES_PER_LOCATION = 52  # the best approach of each face at each spot, about
 PUSH_FURTHER = 1.15  # of the demonstrated turn of a pushed lever
 MIN_OPENING = 0.003  # m: a hand closed further than this holds nothing
+# m the hand opens wider than what it holds to let go (each finger 6 mm clear of it), not
+# as wide as it came in: cup seeds 3, 4, 5 and 9 (stop 21) let go of a pinch of the wall by
+# the handle at 80 mm, the outer finger pressed on the handle's bar as it opened, and
+# backing out the hand lifted the cup by the handle and left it on its side.
+RELEASE_SPARE = 0.012
 
 
 def matrix(m) -> RigidTransform:
@@ -317,6 +322,7 @@ class Progress:
     survey: tuple = ()  # the first frames' environment views, before it is built
     grasp: Grasp | None = None
     carry: tuple = ()  # the carry the reach checked with the grasp (`IkPlan.carry`)
+    held: float = 0.0  # m: the hand's opening when it closed on the object (0: not closed)
     failure: Failure | None = None  # the first
     failures: tuple = ()  # all of them
     log: tuple = ()  # (time, text)
@@ -434,7 +440,8 @@ class PolicyExecutor(LeafSystem):
                                 opening=self._release(p) if opening is None else opening,
                                 label="recover",
                                 grasps=(p.grasp,) if p.grasp is not None else ())
-        return replace(p, phase="retreat", step=p.step + 1, request=request, grasp=None)
+        return replace(p, phase="retreat", step=p.step + 1, request=request, grasp=None,
+                       held=0.0)
 
     def _update(self, context, state) -> None:
         p = self._progress(context)
@@ -581,14 +588,14 @@ class PolicyExecutor(LeafSystem):
                              f"mm wide at {np.round(X_WG.translation(), 3).tolist()}, "
                              f"approach {np.round(X_WG.rotation().col(2), 2).tolist()}")
             return replace(p, phase="close", step=p.step + 1, request=request, grasp=grasp,
-                           carry=getattr(plan, "carry", ()))
+                           carry=getattr(plan, "carry", ()), held=0.0)
         if phase == "close":
             opening = float(self._hand.Eval(context)[0])
             obj = prims[k]["object"]
             if opening < MIN_OPENING:
                 return self._fail(context, p, t, "grasp", "the hand closed on nothing at "
                                   f"the {obj} (opening {opening * 1000:.1f} mm)")
-            return self._follow(context, p, t, q_end, k + 1)
+            return self._follow(context, replace(p, held=opening), t, q_end, k + 1)
         if phase == "follow" and p.grasp is not None and p.grasp.push:
             p = replace(p, primitive=k + 1 if k + 1 < len(prims) and
                         prims[k + 1]["type"] == "break_contact" else k, phase="open")
@@ -611,8 +618,13 @@ class PolicyExecutor(LeafSystem):
         return self._fail(context, p, t, "other", f"unknown phase {phase}")
 
     def _release(self, p: Progress) -> float:
-        """How far the hand opens to let go: as far as it opened to grasp."""
-        return p.grasp.opening if p.grasp is not None else HAND_MAX_OPENING
+        """How far the hand opens to let go: a little wider than what it closed on, at most
+        as far as it opened to grasp."""
+        if p.grasp is None:
+            return HAND_MAX_OPENING
+        if p.held > 0.0:
+            return min(p.grasp.opening, p.held + RELEASE_SPARE)
+        return p.grasp.opening
 
     def _maintain_for(self, k: int) -> dict | None:
         nxt = self.primitives[k + 1] if k + 1 < len(self.primitives) else None
