@@ -86,9 +86,30 @@ def test_first_proposal_is_the_demonstration(demo, proposals):
 
 
 def test_proposals_are_in_order_of_change(proposals):
-    _, _, out = proposals
+    """In order of change; in the water, those that keep the stream where it fell on the
+    dish (the grips round the rim, the drops) before those that move it (tilts, less of
+    the turn), each in order of change."""
+    _, tilt, out = proposals
+    moves = [p.moves_stream for p in out]
+    assert moves == sorted(moves) and any(moves) == tilt
+    for group in (False, True):
+        changes = [p.change for p in out if p.moves_stream == group]
+        assert changes == sorted(changes)
+    if tilt:
+        keeps = [p for p in out if not p.moves_stream]
+        assert {p.drop for p in keeps} == {0.0, *DROPS}
+        assert all(not any(p.tilt) and p.scale == 1.0 for p in keeps)
+        assert {(tuple(p.tilt) != (0.0, 0.0), p.scale != 1.0) for p in out if p.moves_stream}
+
+
+def test_out_of_the_water_proposals_are_in_order_of_change(demo):
+    """A trajectory that never meets the water: tilts and smaller turns in order of change,
+    the least first (a 10 degree tilt before three quarters of the turn)."""
+    dry = [KeyPose(k.time, k.X_WO, () if "water" in k.touching else k.touching) for k in demo]
+    out = propose(dry, "none", centre_O=CENTRE_O, stream_xy=tuple(STREAM_XY))
+    assert not any(p.moves_stream for p in out) and not any(p.drop for p in out)
     changes = [p.change for p in out]
-    assert changes == sorted(changes)
+    assert changes == sorted(changes) and any(out[1].tilt) and out[-1].scale == min(SCALES)
 
 
 def _same_poses(a, b, atol=1e-12):

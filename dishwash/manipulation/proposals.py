@@ -20,6 +20,11 @@ can be out of the arm's reach, or the grasp on a bowl's rim can face away from t
 
 The first proposal is always the demonstration itself; the rest follow in order of how
 little they change it (a grip elsewhere on a symmetric rim counts as almost no change).
+Where the object is rinsed, those that keep the stream exactly where it fell on the dish
+(the grips round the rim and the drops: the stream falls straight down) come before those
+that move it across the dish within the 2 cm the check allows (the tilts and the smaller
+turns): held tilted 10 degrees, four of six cups were put away with dirt left (lab seeds
+5, 6, 9, 10 at stop 21), both held 6 cm lower were rinsed (seeds 2 and 8).
 """
 
 from __future__ import annotations
@@ -73,6 +78,13 @@ class Proposal:
                 + sum(map(abs, self.tilt)) + 2.0 * (1.0 - self.scale) + 3.0 * self.drop)
 
     @property
+    def moves_stream(self) -> bool:
+        """Whether, in the water, the proposal moves where the stream falls on the dish (a
+        tilt or less of the turn does; a drop or a grip round the rim does not)."""
+        return (any(self.tilt) or self.scale != 1.0) and any(
+            "water" in k.touching for k in self.poses)
+
+    @property
     def variant(self) -> tuple:
         """What the proposal changes besides the grip round the symmetry axis (which a
         chosen grasp already holds): its tilt, the share of the turn and the drop."""
@@ -121,9 +133,9 @@ def keeps_contacts(original: KeyPose, proposed: RigidTransform, stream_xy,
 
 def propose(poses: list[KeyPose], symmetry: str, centre_O=(0.0, 0.0, 0.03),
             stream_xy=None, tilt: bool = True) -> list[Proposal]:
-    """The demonstration first, then its alternatives (see the module docstring); no tilts
-    when `tilt` is False (a lever turns on its hinge only). `stream_xy` is where the water
-    stream falls (its axis), for the contact check."""
+    """The demonstration first, then its alternatives in the order the module docstring
+    gives; no tilts when `tilt` is False (a lever turns on its hinge only). `stream_xy` is
+    where the water stream falls (its axis), for the contact check."""
     centre_O = np.asarray(centre_O, float)
     turns = [0.0]
     if symmetry == "z":
@@ -159,7 +171,7 @@ def propose(poses: list[KeyPose], symmetry: str, centre_O=(0.0, 0.0, 0.03),
             new.append(KeyPose(k.time, X, k.touching))
         else:
             out += [Proposal(tuple(new), float(turn), angles, factor, drop) for turn in turns]
-    return sorted(out, key=lambda p: p.change)
+    return sorted(out, key=lambda p: (p.moves_stream, p.change))
 
 
 def _drop_fraction(t: float, wet: list, lift: float | None, down: float | None) -> float:
