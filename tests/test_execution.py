@@ -3,6 +3,7 @@ directions, the IK and path steps on a small scene, and the state machine's clea
 when an object is missing."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -611,6 +612,40 @@ def test_a_retreat_backs_out_of_a_shallow_contact_it_starts_in(tmp_path, depth, 
         np.testing.assert_array_equal(path.waypoints, [Q_READY, plan.q[0]])
     else:
         assert path.failure == "motion planning: no path to retreat"
+
+
+def test_a_retreat_backs_out_at_retreat_speed_then_goes_home_as_fast_as_it_may():
+    """Backed out time-optimally, the soft arm's joints lagged unevenly and swung the hand
+    sideways into the cup it had let go: the back-out is paced at RETREAT_SPEED (the pace
+    row), the way home after it is not."""
+    from dishwash.manipulation.motion import RETREAT_SPEED
+    from dishwash.manipulation.retiming import (
+        ToppraRetimer,
+        retime_joint_path,
+        tracking_acceleration_limits,
+    )
+
+    models = _Models(RigidTransform())
+    request = PlanRequest(step=3, kind="move", q_start=Q_READY, opening=0.05, retreat=0.08,
+                          q_goal=Q_READY + [0.3, 0.2, 0.0, 0.2, 0.0, 0.0, 0.3],
+                          label="retreat")
+    rng = np.random.default_rng(0)
+    plan = plan_ik(request, [], models, rng)
+    path = plan_path(request, plan, models, rng)
+    assert path.failure is None and len(path.waypoints) >= 3
+    out = 0.08 / RETREAT_SPEED
+    assert path.pace[0] == 0.0 and path.pace[1] == pytest.approx(out)
+    np.testing.assert_allclose(path.pace[1:], out)
+    limits = dict(velocity_limits=ToppraRetimer()._v_max,
+                  acceleration_limits=tracking_acceleration_limits())
+    timed = retime_joint_path(path, **limits)
+    unpaced = retime_joint_path(replace(path, pace=None), **limits)
+    assert timed.failure is None and unpaced.failure is None
+    # the back-out alone: at least `out`, where time-optimal it is quicker
+    back = [replace(path, waypoints=path.waypoints[:2], pace=p) for p in (path.pace[:2], None)]
+    assert retime_joint_path(back[0], **limits).duration >= out * 0.999
+    assert retime_joint_path(back[1], **limits).duration < 0.7 * out
+    assert timed.duration - unpaced.duration > 0.25 * out
 
 
 def _tiny_policy(tmp_path) -> tuple[dict, object]:

@@ -45,6 +45,11 @@ FILL_DEPTH = 3  # halvings of a carried step whose joint segment collides (_fill
 # (`_backs_out`): the fingers let go where the dish stands, on the support's reconstruction
 BACK_OUT_DEPTH = 0.005
 PADDING = 0.003  # m kept between the robot and the reconstructed kitchen
+# m/s the hand backs out along its approach after letting go (as the demonstrator's hand
+# took 1.6-1.9 s to leave the dishes). Time-optimal, the soft arm's joints lagged unevenly:
+# cup seed 5 (stop 22), the hand swung 1.5 cm sideways and 5 degrees as it began to rise,
+# pushed the cup it had let go over and lifted it by the handle.
+RETREAT_SPEED = 0.04
 # m: the fingers' padding to the reconstructed kitchen while they pinch a flat dish from the
 # counter (Grasp.support): their tips aim SUPPORT_PRESS below its top, and the pads' spheres
 # reach 2 mm past the fingers' boxes. The hand and the arm keep PADDING, and the fingers are
@@ -664,6 +669,10 @@ def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) 
         # the demonstration's pace: from the start to the first configuration, none
         lead = len(path) - (len(q) - 1)
         message["pace"] = np.concatenate([[plan.times[0]] * lead, plan.times[1:]])
+    elif request.kind == "move" and request.retreat > 0:
+        # the back-out slowly (to its end, `last` - 1), the way home as fast as it goes
+        out = request.retreat / RETREAT_SPEED
+        message["pace"] = out * np.minimum(1.0, np.arange(len(path)) / (last - 1))
     return JointPath(**message, waypoints=np.asarray(path))
 
 
