@@ -710,18 +710,26 @@ def test_the_arm_stays_where_it_is_when_the_policy_ends(tmp_path):
     np.testing.assert_allclose(p.request.q_start, q_now)
 
 
-def test_a_failure_with_the_dish_in_the_hand_lets_go_before_backing_out(tmp_path):
-    """Backing out while the fingers open would carry the dish off (and score a pick the
-    policy never made): the recovery opens the hand where it is, then retreats; a hand that
-    closed on nothing backs out closed."""
+def _two_objects_executor(tmp_path, opening: float):
+    """An executor of the tiny policy with a second object's primitives after the first
+    (so a failure goes on to them), the arm at Q_READY and the hand at `opening`: the
+    executor, its context, the hand's fixed input and a grasp of the 5 cm box."""
     policy, root = _tiny_policy(tmp_path)
     policy["primitives"].append({**policy["primitives"][0], "start": 2.0, "end": 3.0})
     executor = PolicyExecutor(policy, root, q_home=Q_READY, work_dir=tmp_path / "work")
     context = executor.CreateDefaultContext()
     executor.GetInputPort("fr3.position_measured").FixValue(context, Q_READY)
-    hand = executor.GetInputPort("hand.state_measured").FixValue(context, [0.02, 0.0])
+    hand = executor.GetInputPort("hand.state_measured").FixValue(context, [opening, 0.0])
     grasp = grasps_at(trimesh.creation.box([0.05, 0.05, 0.05]), [0.025, 0, 0.0],
                       RigidTransform())[0]
+    return executor, context, hand, grasp
+
+
+def test_a_failure_with_the_dish_in_the_hand_lets_go_before_backing_out(tmp_path):
+    """Backing out while the fingers open would carry the dish off (and score a pick the
+    policy never made): the recovery opens the hand where it is, then retreats; a hand that
+    closed on nothing backs out closed."""
+    executor, context, hand, grasp = _two_objects_executor(tmp_path, 0.02)
     holding = Progress(primitive=0, phase="follow", step=4, grasp=grasp)
     p = executor._fail(context, holding, 1.0, "motion_planning", "no proposal carries it")
     assert p.phase == "recover" and p.request.kind == "hold"
@@ -745,14 +753,7 @@ def test_the_hand_lets_go_a_little_wider_than_what_it_closed_on(tmp_path):
     never wider than it came in, and keeps that opening backing out."""
     from dishwash.manipulation.execution import RELEASE_SPARE
 
-    policy, root = _tiny_policy(tmp_path)
-    policy["primitives"].append({**policy["primitives"][0], "start": 2.0, "end": 3.0})
-    executor = PolicyExecutor(policy, root, q_home=Q_READY, work_dir=tmp_path / "work")
-    context = executor.CreateDefaultContext()
-    executor.GetInputPort("fr3.position_measured").FixValue(context, Q_READY)
-    hand = executor.GetInputPort("hand.state_measured").FixValue(context, [0.034, 0.0])
-    grasp = grasps_at(trimesh.creation.box([0.05, 0.05, 0.05]), [0.025, 0, 0.0],
-                      RigidTransform())[0]
+    executor, context, hand, grasp = _two_objects_executor(tmp_path, 0.034)
     assert grasp.opening > 0.034 + RELEASE_SPARE
     # closing measures what the hand holds (here the next primitive is not a maintained
     # contact, so the executor lets go at once and recovers)
