@@ -45,10 +45,11 @@ FILL_DEPTH = 3  # halvings of a carried step whose joint segment collides (_fill
 # (`_backs_out`): the fingers let go where the dish stands, on the support's reconstruction
 BACK_OUT_DEPTH = 0.005
 PADDING = 0.003  # m kept between the robot and the reconstructed kitchen
-# m/s the hand backs out along its approach after letting go (as the demonstrator's hand
-# took 1.6-1.9 s to leave the dishes). Time-optimal, the soft arm's joints lagged unevenly:
-# cup seed 5 (stop 22), the hand swung 1.5 cm sideways and 5 degrees as it began to rise,
-# pushed the cup it had let go over and lifted it by the handle.
+# m/s the hand backs out along its approach after letting go (the demonstrator's hand took
+# 1.6-1.9 s to leave the dishes). Time-optimal (8 cm in 1.3 s), with a finger still on the
+# cup's handle, the measured hand left the planned line by 18 mm sideways within 0.6 s and
+# dragged the cup it had let go over (cup seed 5, stop 22); at this speed the same drag
+# began and the cup fell back upright.
 RETREAT_SPEED = 0.04
 # m: the fingers' padding to the reconstructed kitchen while they pinch a flat dish from the
 # counter (Grasp.support): their tips aim SUPPORT_PRESS below its top, and the pads' spheres
