@@ -99,7 +99,8 @@ def test_proposals_are_in_order_of_change(proposals):
         keeps = [p for p in out if not p.moves_stream]
         assert {p.drop for p in keeps} == {0.0, *DROPS}
         assert all(not any(p.tilt) and p.scale == 1.0 for p in keeps)
-        assert {(tuple(p.tilt) != (0.0, 0.0), p.scale != 1.0) for p in out if p.moves_stream}
+        kinds = {(tuple(p.tilt) != (0.0, 0.0), p.scale != 1.0) for p in out if p.moves_stream}
+        assert {(True, False), (False, True)} <= kinds  # the tilts and the smaller turns
 
 
 def test_out_of_the_water_proposals_are_in_order_of_change(demo):
