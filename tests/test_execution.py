@@ -619,11 +619,8 @@ def test_a_retreat_backs_out_at_retreat_speed_then_goes_home_as_fast_as_it_may()
     sideways into the cup it had let go: the back-out is paced at RETREAT_SPEED (the pace
     row), the way home after it is not."""
     from dishwash.manipulation.motion import RETREAT_SPEED
-    from dishwash.manipulation.retiming import (
-        ToppraRetimer,
-        retime_joint_path,
-        tracking_acceleration_limits,
-    )
+    from dishwash.manipulation.retiming import retime_joint_path, tracking_acceleration_limits
+    from dishwash.world.fr3 import joint_limits, make_control_plant
 
     models = _Models(RigidTransform())
     request = PlanRequest(step=3, kind="move", q_start=Q_READY, opening=0.05, retreat=0.08,
@@ -636,7 +633,8 @@ def test_a_retreat_backs_out_at_retreat_speed_then_goes_home_as_fast_as_it_may()
     out = 0.08 / RETREAT_SPEED
     assert path.pace[0] == 0.0 and path.pace[1] == pytest.approx(out)
     np.testing.assert_allclose(path.pace[1:], out)
-    limits = dict(velocity_limits=ToppraRetimer()._v_max,
+    plant, fr3, _ = make_control_plant()
+    limits = dict(velocity_limits=joint_limits(plant, fr3)["velocity"],
                   acceleration_limits=tracking_acceleration_limits())
     timed = retime_joint_path(path, **limits)
     unpaced = retime_joint_path(replace(path, pace=None), **limits)

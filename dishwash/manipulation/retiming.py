@@ -5,9 +5,10 @@
 makes such a path through joint waypoints. `ToppraRetimer` does both inside a Diagram: a
 `JointPath` in, a `TimedTrajectory` out.
 
-A path may carry a pace: the demonstration's time at each waypoint. A maintained contact
-is then followed nowhere faster than it was demonstrated (a rinse's sweep, sped up where
-the rest of the carry is slow, left dirt: see `retime`).
+A path may carry a pace: a time at each waypoint that it is followed nowhere faster than.
+A maintained contact's pace is the demonstration's time (a rinse's sweep, sped up where
+the rest of the carry is slow, left dirt: see `retime`); a retreat's backs the hand out at
+a walking pace (`motion.RETREAT_SPEED`).
 
 Toppra's profile is bang-bang: it rides the limits it is given. It is therefore given the limits
 scaled by `margin` (0.95), and the result is checked by dense sampling against the true limits
@@ -95,8 +96,9 @@ class JointPath:
     force: float = 40.0
     failure: str | None = None
     carrying: bool = False  # the hand holds an object in the air (its load is taken out)
-    # s: the demonstration's time at each waypoint (non-decreasing), for a maintained
-    # contact: no stretch of the path is followed faster than it was shown (`retime`)
+    # s at each waypoint (non-decreasing): no stretch of the path is followed faster than
+    # its pace (`retime`): a maintained contact's is the demonstration's time, a retreat's
+    # its back-out at RETREAT_SPEED
     pace: np.ndarray | None = None
 
     def __post_init__(self):
@@ -176,9 +178,9 @@ def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
     RetimingError.
 
     `paced`: the path (a PiecewisePolynomial) has a pace as its last row (`path_through`),
-    the demonstration's time along it, limited like a joint to a speed of 1 (times
-    `margin`): no stretch is followed more quickly than it was shown. The trajectory
-    returned has the joints' rows only."""
+    a time along it (the demonstration's, for a maintained contact), limited like a joint
+    to a speed of 1 (times `margin`): no stretch is followed more quickly than its pace.
+    The trajectory returned has the joints' rows only."""
     if paced and not isinstance(path, PiecewisePolynomial):
         raise ValueError("a paced path must be a PiecewisePolynomial (path_through)")
     dof = path.rows() - int(paced)
