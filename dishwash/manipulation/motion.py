@@ -306,14 +306,20 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                 q_carry = None
             # the grasp in the request's frame (the start pose is never tilted)
             X_OG = X_ref.inverse().multiply(X_WO).multiply(X_OG)
-            logger.info("reach: proposal turn %.0f deg, grasp %d tried", np.degrees(
-                proposal.turn), tried)
+            logger.info("reach: proposal %s, turn %.0f deg, taken at pair %d (before it: %s)",
+                        proposal.variant, np.degrees(proposal.turn), tried,
+                        _counted(reasons) or "none")
             return IkPlan(request.step, np.asarray(r.q), replace(grasp, X_OG=X_OG), tried=tried,
                           carry=(proposal.variant, q_carry) if q_carry is not None else ())
-    counts = Counter(r.split(" at ")[0] if r.startswith("carrying") else r for r in reasons)
-    why = "; ".join(f"{n}× {r}" for r, n in counts.most_common(3)) or "no proposal"
     return IkPlan(request.step, failure="motion planning: no proposal lets the arm "
-                  f"{request.label} ({tried} tried: {why})", tried=tried)
+                  f"{request.label} ({tried} tried: {_counted(reasons, 3) or 'no proposal'})",
+                  tried=tried)
+
+
+def _counted(reasons: list, most: int | None = None) -> str:
+    """The reasons pairs were refused, counted ("21× carrying: in collision; …")."""
+    counts = Counter(r.split(" at ")[0] if r.startswith("carrying") else r for r in reasons)
+    return "; ".join(f"{n}× {r}" for r, n in counts.most_common(most))
 
 
 def _sliding(tcp_poses: list, X_start: RigidTransform, push: bool) -> list:
