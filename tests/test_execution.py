@@ -424,6 +424,41 @@ def test_a_grasp_is_taken_only_if_the_whole_carry_is_free(box_scene, tmp_path):
             assert plan.failure is not None and "carrying: in collision" in plan.failure
 
 
+def test_a_follow_whose_own_solve_fails_takes_the_configurations_the_reach_checked(
+        box_scene, monkeypatch):
+    """The reach found the carry whole; the follow's IK, from other random starts, fails
+    (cup seed 9, stop 23): the follow takes the reach's configurations from where the arm
+    is, and checks them as its own. A proposal the reach did not check has none to take."""
+    import dishwash.manipulation.motion as motion
+
+    root, cube, X_WO = box_scene
+    models = _Models(RigidTransform())
+    grasps = tuple(grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[:4])
+    poses = _lift_and_carry(X_WO)
+    table = MeshBody("table", (str(root / "table.obj"),))
+    request = PlanRequest(step=1, kind="reach", q_start=Q_READY, touching=("cube",),
+                          bodies=(table, MeshBody("cube", (str(root / "cube.obj"),), X_WO)),
+                          poses=poses, grasps=grasps, label="reach")
+    proposals = propose(list(poses), "none", tilt=False)
+    plan = plan_ik(request, proposals, models, np.random.default_rng(0))
+    assert plan.failure is None
+    checked, q_carry = plan.carry
+    monkeypatch.setattr(motion, "_follow_ik",
+                        lambda *args, **kw: (None, "unreachable at key pose 3", []))
+    q_start = plan.q[-1] + 0.004  # the arm a little off where the reach put it
+    follow = PlanRequest(step=2, kind="follow", q_start=q_start, bodies=(table,),
+                         poses=poses, grasps=(plan.grasp,), carry=plan.carry, label="carry")
+    carried = plan_ik(follow, proposals, models, np.random.default_rng(1))
+    assert carried.failure is None
+    np.testing.assert_array_equal(carried.q[0], q_start)
+    np.testing.assert_array_equal(carried.q[-1], q_carry[-1])
+    for qi in q_carry[1:]:  # every one of them, with whatever the fill-in put between
+        assert np.any(np.all(carried.q == qi, axis=1))
+    unchecked = replace(follow, carry=())
+    failed = plan_ik(unchecked, proposals, models, np.random.default_rng(1))
+    assert failed.failure is not None and "unreachable at key pose 3" in failed.failure
+
+
 def test_a_carry_that_takes_the_held_object_through_the_kitchen_is_refused(box_scene,
                                                                              tmp_path):
     """Lifted and carried sideways over a block that only the cube's underside meets (the

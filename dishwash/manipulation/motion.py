@@ -470,6 +470,14 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
             q, why, reached = _follow_ik(models, model, poses, request.q_start, rng, seeds,
                                          axis, wet if keep_turn else None, X_OG,
                                          _dry(air, wet))
+            if q is None and seeds is not None and not (in_water and keep_turn):
+                # The reach found this carry whole; solved again from other random starts it
+                # can fail (cup seed 9, stop 23: at dense pose 80 of 108, where the replay of
+                # the same request passes). The reach's own configurations, from where the arm
+                # is, keep its promise; the checks below still apply.
+                logger.info("follow: %s; the reach's configurations taken instead", why)
+                q = np.vstack([np.asarray(request.q_start)[None], seeds[1:]])
+                reached = [model.X_WG(qi) for qi in q]
             if q is not None:
                 # between the poses reached (turned about the free axis as the IK chose)
                 q, q_air, q_wet, q_times = _fill_in(models, model, reached, air, wet, times, q,
