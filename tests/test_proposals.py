@@ -87,8 +87,8 @@ def test_first_proposal_is_the_demonstration(demo, proposals):
 
 def test_proposals_are_in_order_of_change(proposals):
     """In order of change; in the water, those that keep the stream where it fell on the
-    dish (the grips round the rim, the drops) before those that move it (tilts, less of
-    the turn), each in order of change."""
+    dish (the grips round the rim, the drops, less of the turn in the air) before those
+    that move it (the tilts), each in order of change."""
     _, tilt, out = proposals
     moves = [p.moves_stream for p in out]
     assert moves == sorted(moves) and any(moves) == tilt
@@ -98,9 +98,10 @@ def test_proposals_are_in_order_of_change(proposals):
     if tilt:
         keeps = [p for p in out if not p.moves_stream]
         assert {p.drop for p in keeps} == {0.0, *DROPS}
-        assert all(not any(p.tilt) and p.scale == 1.0 for p in keeps)
-        kinds = {(tuple(p.tilt) != (0.0, 0.0), p.scale != 1.0) for p in out if p.moves_stream}
-        assert {(True, False), (False, True)} <= kinds  # the tilts and the smaller turns
+        assert {p.scale for p in keeps} == {1.0, *SCALES}
+        assert all(not any(p.tilt) for p in keeps)
+        assert all(any(p.tilt) and p.scale == 1.0 and not p.drop
+                   for p in out if p.moves_stream)
 
 
 def test_out_of_the_water_proposals_are_in_order_of_change(demo):
@@ -184,20 +185,33 @@ def test_tilts_turn_the_dish_about_its_middle(demo, proposals):
                 assert angle == pytest.approx(np.hypot(*p.tilt), abs=1e-6)
 
 
-def test_scaled_proposals_turn_less_from_the_start_in_the_air(demo, proposals):
-    """A scaled proposal keeps `scale` of each in-air pose's turn away from the start."""
-    _, _, out = proposals
-    R0 = demo[0].X_WO.rotation()
-
-    def away(X):
-        return X.rotation().multiply(R0.inverse()).ToAngleAxis().angle()
-
-    for p in out:
-        if p.scale == 1.0 or any(p.tilt):
-            continue
+def test_scaled_proposals_turn_less_in_the_air_from_where_a_contact_left_the_dish(
+        demo, proposals):
+    """A scaled proposal keeps `scale` of the turn of each pose that touches nothing, away
+    from the orientation of the last pose that touched something (the counter at the
+    start, the water after the rinse); the poses in the water and on a support are the
+    demonstration's, so the stream falls where it fell."""
+    _, tilt, out = proposals
+    scaled = [p for p in out if p.scale != 1.0 and not any(p.tilt)]
+    assert {p.scale for p in scaled} == (set(SCALES) if tilt else set())
+    for p in scaled:
+        assert not p.moves_stream
+        R_left = demo[0].X_WO.rotation()
         for k, q in zip(demo, p.poses, strict=True):
-            if "environment" not in k.touching:
-                assert away(q.X_WO) == pytest.approx(p.scale * away(k.X_WO), abs=1e-6)
+            if k.touching:
+                R_left = k.X_WO.rotation()
+                np.testing.assert_allclose(q.X_WO.GetAsMatrix4(), k.X_WO.GetAsMatrix4(),
+                                           atol=1e-12)
+                continue
+
+            def away(X, R=R_left):
+                return X.rotation().multiply(R.inverse()).ToAngleAxis().angle()
+
+            assert away(k.X_WO) > 0.05  # the demonstration turns there
+            assert away(q.X_WO) == pytest.approx(p.scale * away(k.X_WO), abs=1e-6)
+            # about the dish's middle: the middle stays where it was
+            np.testing.assert_allclose(q.X_WO.multiply(CENTRE_O), k.X_WO.multiply(CENTRE_O),
+                                       atol=1e-12)
 
 
 def test_keeps_contacts_keeps_the_stream_on_the_same_spot():

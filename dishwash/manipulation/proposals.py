@@ -11,8 +11,11 @@ can be out of the arm's reach, or the grasp on a bowl's rim can face away from t
   environment at the start or the end stay as they are, so the dish still stands on its
   base), as long as the pose still touches what it touched (the water: the stream still
   falls on the same spot of the dish, within 2 cm);
-- less of the demonstration's turn away from the start orientation in the air (the human's
-  wrist flips a bowl 150 degrees to pour; 90 empties it too), with the same contact check;
+- less of the demonstration's turn where the object touches nothing, counted from the
+  orientation the last contact left it in (on the counter at the start, in the water after
+  the rinse): the human's wrist flips a bowl 150 degrees to pour, and 90 empties it too;
+  the fork's shake turns it 126 degrees about its handle, and a pinch from above then puts
+  the wrist into the counter. The poses in the water and on a support stay as shown;
 - lower under the stream, while the object is in the water: the water still falls on the
   same spot (a hand holding a bowl's rim 17 cm under the outlet, where the human's did,
   meets the spout); on the way in and out the drop ramps in near the stream only, so the
@@ -21,10 +24,11 @@ can be out of the arm's reach, or the grasp on a bowl's rim can face away from t
 The first proposal is always the demonstration itself; the rest follow in order of how
 little they change it (a grip elsewhere on a symmetric rim counts as almost no change).
 Where the object is rinsed, those that keep the stream exactly where it fell on the dish
-(the grips round the rim and the drops: the stream falls straight down) come before those
-that move it across the dish within the 2 cm the check allows (the tilts and the smaller
-turns): held tilted 10 degrees, four of six cups were put away with dirt left (lab seeds
-5, 6, 9, 10 at stop 21), both held 6 cm lower were rinsed (seeds 2 and 8).
+(the grips round the rim, the drops: the stream falls straight down; and the smaller
+turns, which leave the poses in the water as they are) come before those that move it
+across the dish within the 2 cm the check allows (the tilts): held tilted 10 degrees, four
+of six cups were put away with dirt left (lab seeds 5, 6, 9, 10 at stop 21), both held
+6 cm lower were rinsed (seeds 2 and 8).
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ from dishwash.manipulation.messages import StepMemo, step_key
 
 TURN_STEPS = 12  # about a symmetry axis: every 30 degrees
 TILTS = np.radians([-10.0, 10.0])  # about the other axes, on the poses in the air
-SCALES = (0.75, 0.6)  # less of the demonstration's turn away from upright, in the air
+SCALES = (0.75, 0.6)  # less of the demonstration's turn where the object touches nothing
 DROPS = (0.06, 0.12, 0.18)  # m lower under the stream (the water still falls on the same spot)
 TURN_WEIGHT = 0.05  # of a turn about the symmetry axis in `Proposal.change`, per rad
 # m from the stream's axis (horizontally) within which all of a drop applies, and beyond
@@ -66,7 +70,7 @@ class Proposal:
     poses: tuple  # of KeyPose
     turn: float = 0.0  # rad about the symmetry axis
     tilt: tuple = (0.0, 0.0)  # rad about the object's x and y axes, in the air
-    scale: float = 1.0  # of the demonstration's turn away from the start orientation
+    scale: float = 1.0  # of the turn where it touches nothing, from where a contact left it
     drop: float = 0.0  # m lower while the object is in the water
 
     @property
@@ -80,9 +84,9 @@ class Proposal:
     @property
     def moves_stream(self) -> bool:
         """Whether, in the water, the proposal moves where the stream falls on the dish (a
-        tilt or less of the turn does; a drop or a grip round the rim does not)."""
-        return (any(self.tilt) or self.scale != 1.0) and any(
-            "water" in k.touching for k in self.poses)
+        tilt does; a drop, a grip round the rim or less of the turn out of the water does
+        not)."""
+        return any(self.tilt) and any("water" in k.touching for k in self.poses)
 
     @property
     def variant(self) -> tuple:
@@ -154,14 +158,18 @@ def propose(poses: list[KeyPose], symmetry: str, centre_O=(0.0, 0.0, 0.03),
     on_support = [k.time for k in poses if "environment" in k.touching]
     lift = max([t for t in on_support if wet and t < wet[0]], default=None)
     down = min([t for t in on_support if wet and t > wet[-1]], default=None)
-    R_start = poses[0].X_WO.rotation() if poses else RotationMatrix()
     out = []
     for angles, factor, drop in variants:
         new = []
+        R_left = poses[0].X_WO.rotation() if poses else RotationMatrix()
         for k in poses:
             X = k.X_WO
+            if k.touching:  # the turn in the air is counted from where a contact left it
+                R_left = X.rotation()
             if "environment" not in k.touching:  # in the air
-                X = tilted(scaled(X, R_start, factor, centre_O), angles, centre_O)
+                if not k.touching:  # touching nothing: less of the turn
+                    X = scaled(X, R_left, factor, centre_O)
+                X = tilted(X, angles, centre_O)
                 if drop:
                     X = RigidTransform(X.rotation(), X.translation() - [
                         0.0, 0.0, drop * _drop_fraction(k.time, wet, lift, down)
