@@ -650,9 +650,10 @@ def test_a_retreat_backs_out_of_a_shallow_contact_it_starts_in(tmp_path, depth, 
 
 
 def test_a_retreat_backs_out_at_retreat_speed_then_goes_home_as_fast_as_it_may():
-    """Backed out time-optimally, the soft arm's joints lagged unevenly and swung the hand
-    sideways into the cup it had let go: the back-out is paced at RETREAT_SPEED (the pace
-    row), the way home after it is not."""
+    """Backed out time-optimally, with a finger still on the cup's handle, the measured hand
+    left the planned line sideways and dragged the cup it had let go over (cup seed 5, stop
+    22): the back-out is paced at RETREAT_SPEED (the pace row), the way home after it is
+    not."""
     from dishwash.manipulation.motion import RETREAT_SPEED
     from dishwash.manipulation.retiming import retime_joint_path, tracking_acceleration_limits
     from dishwash.world.fr3 import joint_limits, make_control_plant
