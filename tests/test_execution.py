@@ -247,7 +247,7 @@ def test_in_the_water_a_bowl_keeps_its_turn_and_the_stream_goes_round_its_wall()
         p_W = R.multiply(p_O)
         keys.append(KeyPose(float(k), RigidTransform(R, [*(stream - p_W[:2]), 0.4 - p_W[2]]),
                             ("water",)))
-    poses, _, wet, times = _dense(keys, X_OG)
+    poses, _, wet, times, _ = _dense(keys, X_OG)
     assert all(wet) and times[0] == 0.0 and times[-1] == 29.0
     assert np.all(np.diff(times) >= 0)
     X_GO = X_OG.inverse()
@@ -285,7 +285,8 @@ def test_a_carried_step_whose_segment_collides_is_split(tmp_path):
     """Two follow configurations a swing of the first joint apart, each clear of a small
     block, the straight joint segment between them through it (the tcp swings on an arc,
     the block sits on it, just outside the tcp poses' chord): the step is split at the tcp
-    pose halfway, and the path is clear. A clear step is left as it is."""
+    pose halfway, and the path is clear. A clear step is left as it is, and so is one whose
+    way is left to RRT-Connect (`joined`)."""
     models = _Models(RigidTransform())
     free = models.get((), (), 0.0)
     a, b = Q_READY + np.eye(7)[0] * 0.3, Q_READY - np.eye(7)[0] * 0.3
@@ -298,16 +299,24 @@ def test_a_carried_step_whose_segment_collides_is_split(tmp_path):
     poses = [free.X_WG(a), free.X_WG(b)]
     assert model.config_free(a) and model.config_free(b)
     assert not model.path_free(np.array([a, b]))
-    q, air, wet, times = _fill_in(models, model, poses, [True, True], [False, False],
-                                  [1.0, 2.0], np.array([a, b]), np.random.default_rng(0))
+    q, air, wet, times, joined = _fill_in(models, model, poses, [True, True], [False, False],
+                                          [1.0, 2.0], np.array([a, b]),
+                                          np.random.default_rng(0))
+    assert not any(joined) and len(joined) == len(q)
     assert len(q) > 2 and len(air) == len(q) == len(wet) == len(times) and not any(wet)
     assert times[0] == 1.0 and times[-1] == 2.0 and np.all(np.diff(times) > 0)
     np.testing.assert_array_equal(q[0], a)
     np.testing.assert_array_equal(q[-1], b)
     assert model.path_free(q)
-    same, _, _, _ = _fill_in(models, free, poses, [True, True], [False, False], [1.0, 2.0],
-                             np.array([a, b]), np.random.default_rng(0))
+    same, *_ = _fill_in(models, free, poses, [True, True], [False, False], [1.0, 2.0],
+                        np.array([a, b]), np.random.default_rng(0))
     np.testing.assert_array_equal(same, [a, b])
+    # a step whose way is left to RRT-Connect (`freed`) is not split
+    left, *_, joined = _fill_in(models, model, poses, [True, True], [False, False], [1.0, 2.0],
+                                np.array([a, b]), np.random.default_rng(0),
+                                joined=[False, True])
+    np.testing.assert_array_equal(left, [a, b])
+    assert joined == (False, True)
 
 
 def test_in_the_air_the_hand_tilts_clear_of_an_overhang(tmp_path):
@@ -411,7 +420,7 @@ def test_a_grasp_is_taken_only_if_the_whole_carry_is_free(box_scene, tmp_path):
             assert plan.failure is None
             # the carry it checked goes to the follow, which starts from it
             checked, q_carry = plan.carry
-            assert checked == ((0.0, 0.0), 1.0, 0.0) and q_carry.shape[1] == 7
+            assert checked == ((0.0, 0.0), 1.0, 0.0, False) and q_carry.shape[1] == 7
             follow = PlanRequest(step=2, kind="follow", q_start=plan.q[-1], bodies=(table,),
                                  poses=poses, grasps=(plan.grasp,), carry=plan.carry,
                                  label="carry")
@@ -422,6 +431,55 @@ def test_a_grasp_is_taken_only_if_the_whole_carry_is_free(box_scene, tmp_path):
         else:
             # the dense check's reason (a key pose alone would say "carrying: key pose")
             assert plan.failure is not None and "carrying: in collision" in plan.failure
+
+
+def test_where_no_carry_is_clear_the_way_from_the_water_to_the_support_is_the_planners(
+        box_scene, tmp_path):
+    """Rinsed 15 cm above its table, then carried 25 cm sideways through a block that only
+    the cube's underside meets, and set down: the demonstration's way is refused, so the
+    reach takes the last proposal (`freed`), whose way from the water to the descent onto
+    the support is RRT-Connect's, and the follow carries it so: out of the water, round the
+    block with the cube in the hand, down as shown. Without the block the demonstration's
+    way is taken."""
+    root, cube, X_WO = box_scene
+    block = _box_body(tmp_path, "block", [0.04, 0.04, 0.02],
+                      X_WO.translation() + [0.0, 0.125, 0.15])
+    models = _Models(RigidTransform())
+    grasps = tuple(grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[:2])
+    R, p = X_WO.rotation(), X_WO.translation()
+    poses = (KeyPose(0.0, X_WO, ("environment",)),
+             KeyPose(1.0, RigidTransform(R, p + [0.0, 0.0, 0.15]), ("water",)),
+             KeyPose(2.0, RigidTransform(R, p + [0.0, 0.125, 0.15])),
+             KeyPose(3.0, RigidTransform(R, p + [0.0, 0.25, 0.15])),
+             KeyPose(4.0, RigidTransform(R, p + [0.0, 0.25, 0.02]), ("environment",)))
+    proposals = propose(list(poses), "none", tilt=False)
+    assert [q.free for q in proposals] == [False, True]
+    cube_body = MeshBody("cube", (str(root / "cube.obj"),), X_WO)
+    for obstacles, demonstrated in (((), True), ((block,), False)):
+        request = PlanRequest(step=1, kind="reach", q_start=Q_READY, touching=("cube",),
+                              bodies=(*obstacles, cube_body), poses=poses, grasps=grasps,
+                              label="reach")
+        plan = plan_ik(request, proposals, models, np.random.default_rng(0))
+        assert plan.failure is None
+        assert plan.carry[0] == proposals[0 if demonstrated else 1].variant
+        if demonstrated:
+            continue
+        assert plan.tried == len(grasps) + 1  # the demonstration's, with each grasp, first
+        held = MeshBody("cube", (str(root / "cube.obj"),), plan.grasp.X_OG.inverse(), "hand")
+        follow = PlanRequest(step=2, kind="follow", q_start=plan.q[-1], bodies=(block, held),
+                             poses=poses[1:], grasps=(plan.grasp,), carry=plan.carry,
+                             label="carry")
+        carried = plan_ik(follow, propose(list(poses[1:]), "none", tilt=False), models,
+                          np.random.default_rng(1))
+        assert carried.failure is None and carried.tried == 1 and carried.joined == ()
+        assert _carried_free(follow, carried, models)  # every step, the joins' too
+        path = plan_path(follow, carried, models, np.random.default_rng(2))
+        assert path.failure is None
+        # out of the water first, and set down at the end, as shown
+        tcp = [models.get((), (), 0.0).X_WG(q).translation() for q in path.waypoints]
+        X_OG = plan.grasp.X_OG
+        np.testing.assert_allclose(tcp[-1], poses[-1].X_WO.multiply(X_OG).translation(),
+                                   atol=0.01)
 
 
 def test_a_follow_whose_own_solve_fails_takes_the_configurations_the_reach_checked(

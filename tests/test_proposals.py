@@ -12,6 +12,7 @@ from dishwash.manipulation.proposals import (
     DROP_FAR,
     DROP_NEAR,
     DROPS,
+    FREE_WEIGHT,
     SCALES,
     TILTS,
     TURN_STEPS,
@@ -19,6 +20,7 @@ from dishwash.manipulation.proposals import (
     PoseProposer,
     Proposal,
     _near_stream,
+    freed,
     keeps_contacts,
     propose,
 )
@@ -64,9 +66,11 @@ def demo():
 @pytest.fixture(scope="module", params=[("z", True), ("z", False), ("none", True),
                                         ("none", False)], ids=lambda p: f"{p[0]}-tilt{p[1]}")
 def proposals(request, demo):
+    """Those that keep the demonstration's way (all but the last, `freed`, tested alone)."""
     symmetry, tilt = request.param
-    return symmetry, tilt, propose(demo, symmetry, centre_O=CENTRE_O,
-                                   stream_xy=tuple(STREAM_XY), tilt=tilt)
+    return symmetry, tilt, [p for p in propose(demo, symmetry, centre_O=CENTRE_O,
+                                               stream_xy=tuple(STREAM_XY), tilt=tilt)
+                            if not p.free]
 
 
 def test_the_demonstration_touches_what_it_says(demo):
@@ -237,11 +241,12 @@ def test_tilts_that_move_the_stream_off_the_spot_are_dropped(demo):
     high = np.array([0.0, 0.0, 0.25])
     out = propose(demo, "z", centre_O=high, stream_xy=tuple(STREAM_XY))
     every = propose(demo, "z", centre_O=high, stream_xy=None)
-    assert len(every) == TURN_STEPS * (1 + 2 * len(TILTS) + len(SCALES) + len(DROPS))
-    assert TURN_STEPS <= len(out) < len(every)
+    assert len(every) == TURN_STEPS * (1 + 2 * len(TILTS) + len(SCALES) + len(DROPS) + 1)
+    assert 2 * TURN_STEPS <= len(out) < len(every)
     _same_poses(demo, out[0].poses)
     assert out[0].turn == 0.0 and not any(out[0].tilt)
-    assert sum(not any(p.tilt) and p.scale == 1.0 and not p.drop for p in out) == TURN_STEPS
+    assert sum(not any(p.tilt) and p.scale == 1.0 and not p.drop and not p.free
+               for p in out) == TURN_STEPS
 
 
 def _request(poses, symmetry="z", tilt=True, step=4, kind="reach") -> PlanRequest:
@@ -259,10 +264,9 @@ def test_pose_proposer_system(demo, symmetry, tilt):
     assert step == 4
     expected = propose(demo, symmetry, stream_xy=tuple(STREAM_XY), tilt=tilt)
     assert len(out) == len(expected) == (
-        12 * (5 + len(SCALES) + len(DROPS)) if symmetry == "z" else 1)
+        12 * (5 + len(SCALES) + len(DROPS) + 1) if symmetry == "z" else 2)
     for a, b in zip(out, expected, strict=True):
-        assert (a.turn, tuple(a.tilt), a.scale, a.drop) == (b.turn, tuple(b.tilt), b.scale,
-                                                            b.drop)
+        assert a.variant == b.variant and a.turn == b.turn
         _same_poses(b.poses, a.poses)
     _same_poses(demo, out[0].poses)
 
@@ -273,7 +277,7 @@ def test_a_follow_is_offered_no_turns(demo):
     context = proposer.CreateDefaultContext()
     proposer.GetInputPort("request").FixValue(context, _request(demo, "z", kind="follow"))
     _, out = proposer.GetOutputPort("proposals").Eval(context)
-    assert len(out) == 5 + len(SCALES) + len(DROPS) and all(p.turn == 0.0 for p in out)
+    assert len(out) == 5 + len(SCALES) + len(DROPS) + 1 and all(p.turn == 0.0 for p in out)
 
 
 def test_pose_proposer_without_poses():
@@ -329,3 +333,35 @@ def test_every_grip_round_the_rim_comes_before_a_tilt(proposals):
     plain = [not any(p.tilt) and p.scale == 1.0 and not p.drop for p in out]
     n = TURN_STEPS if symmetry == "z" else 1
     assert all(plain[:n]) and (not tilt or not plain[n])
+
+
+@pytest.mark.parametrize("symmetry, tilt", [("z", True), ("none", True), ("none", False)])
+def test_last_the_way_from_the_water_to_the_support_is_left_to_the_planner(demo, symmetry,
+                                                                           tilt):
+    """After every other proposal (one per grip round the rim), the demonstration with the
+    poses after the rinse that touch nothing dropped, up to the descent onto the support
+    (within DESCENT_RADIUS of where the dish is set down): the first pose after the gap is
+    `joined`, the way to it the motion planner's. The contacts are the demonstration's.
+    Without water, or with nothing between the water and the support, there is none."""
+    out = propose(demo, symmetry, centre_O=CENTRE_O, stream_xy=tuple(STREAM_XY), tilt=tilt)
+    free = [p for p in out if p.free]
+    assert len(free) == (TURN_STEPS if symmetry == "z" else 1)
+    assert out[-len(free):] == free and all(p.change >= FREE_WEIGHT for p in free)
+    last_wet = max(i for i, k in enumerate(demo) if "water" in k.touching)
+    for p in free:
+        _same_poses(demo[:last_wet + 1], p.poses[:last_wet + 1])
+        assert not any(q.joined for q in p.poses[:last_wet + 1])
+        # the demo's pose after the water is 11 cm from where it is set down: dropped
+        joined = p.poses[last_wet + 1]
+        assert joined.joined and joined.time == demo[-1].time and joined.touching == ENV
+        np.testing.assert_allclose(joined.X_WO.GetAsMatrix4(), demo[-1].X_WO.GetAsMatrix4())
+        assert len(p.poses) == len(demo) - 1
+    # a pose above where it is set down is kept as the descent, and the first joined
+    above = KeyPose(6.5, RigidTransform(demo[-1].X_WO.rotation(),
+                                        demo[-1].X_WO.translation() + [0.0, 0.0, 0.1]))
+    way = freed([*demo[:-1], above, demo[-1]])
+    assert [k.time for k in way] == [k.time for k in demo[:last_wet + 1]] + [6.5, 7.0]
+    assert way[-2].joined and not way[-1].joined
+    assert freed([KeyPose(k.time, k.X_WO, () if "water" in k.touching else k.touching)
+                  for k in demo]) is None
+    assert freed([*demo[:last_wet + 1], demo[-1]]) is None

@@ -86,6 +86,8 @@ class IkPlan:
     # and the configurations along its dense poses, for the follow to start from
     carry: tuple = ()
     kept_turn: bool = False  # a follow's held bowl kept its turn in the water (`_follow_ik`)
+    # for a follow: the configurations the way to which is left to RRT-Connect (`freed`)
+    joined: tuple = ()
 
 
 class _Models:
@@ -228,89 +230,96 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
     X_ref = request.poses[0].X_WO
     tried = 0
     reasons = []
-    per_proposal = max(GRASPS_PER_PROPOSAL, MAX_TRIES // max(1, len(proposals)))
-    for proposal in proposals:
+    regular = [p for p in proposals if not p.free]
+    per_proposal = max(GRASPS_PER_PROPOSAL, MAX_TRIES // max(1, len(regular)))
+    # the freed proposals last, past the others' MAX_TRIES: only where none of them carries
+    pairs = [(p, g) for p in regular for g in request.grasps[:per_proposal]][:MAX_TRIES] + [
+        (p, g) for p in proposals if p.free for g in request.grasps[:GRASPS_PER_PROPOSAL]]
+    for proposal, grasp in pairs:
         X_WO = proposal.poses[0].X_WO
-        for grasp in request.grasps[:per_proposal]:
-            if tried >= MAX_TRIES:
-                break
-            tried += 1
-            reach_model = models.get(request.bodies, request.touching, grasp.opening, grasp)
-            X_OG = proposal.grip().multiply(grasp.X_OG)
-            X_WG = X_WO.multiply(X_OG)
-            # The grasp first (the hardest pose, near the support), then back out along
-            # the approach, each seeded from the last: the path in is that, reversed.
-            r = _solve_path(models, reach_model, grasp.approach(X_WG)[::-1], request.q_start,
-                            rng, starts=6)
-            if not r.success:
-                reasons.append(f"{r.reason} at approach pose {r.failed_index}")
+        tried += 1
+        reach_model = models.get(request.bodies, request.touching, grasp.opening, grasp)
+        X_OG = proposal.grip().multiply(grasp.X_OG)
+        X_WG = X_WO.multiply(X_OG)
+        # The grasp first (the hardest pose, near the support), then back out along
+        # the approach, each seeded from the last: the path in is that, reversed.
+        r = _solve_path(models, reach_model, grasp.approach(X_WG)[::-1], request.q_start,
+                        rng, starts=6)
+        if not r.success:
+            reasons.append(f"{r.reason} at approach pose {r.failed_index}")
+            continue
+        r = replace(r, q=np.asarray(r.q)[::-1])
+        strict = models.get(request.bodies, (), grasp.opening)
+        # the coarse convex parts cap a bowl's opening, so only before it
+        if not all(strict.config_free(q) for q in r.q[:grasp.clear_poses]):
+            reasons.append("the approach meets the object")
+            continue
+        if not reach_model.path_free(r.q):  # as the path planner will check it
+            reasons.append("the approach collides between its poses")
+            continue
+        follow = _sliding([k.X_WO.multiply(X_OG) for k in proposal.poses[1:]], X_WG,
+                          grasp.push)
+        if follow:
+            # carried, the object is in the hand, not where it stood
+            carry_bodies = tuple(b for b in _without_held(request.bodies)
+                                 if b.name not in request.touching)
+            carry = models.get(carry_bodies, (), max(grasp.width, 0.0), grasp)
+            axis = _free_axis(request, grasp)
+            keys = _subsample(list(zip(follow, proposal.poses[1:], strict=True)),
+                              FEASIBILITY_POSES)
+            bad = next(((k, f) for k, (X, key) in enumerate(keys)
+                        if not (f := _reachable(models, carry, X, (r.q[-1], request.q_start),
+                                                rng, axis, air=not key.touching)).success),
+                       None)
+            if bad is not None:
+                reasons.append(f"carrying: key pose {bad[0]}: {bad[1].reason}")
                 continue
-            r = replace(r, q=np.asarray(r.q)[::-1])
-            strict = models.get(request.bodies, (), grasp.opening)
-            # the coarse convex parts cap a bowl's opening, so only before it
-            if not all(strict.config_free(q) for q in r.q[:grasp.clear_poses]):
-                reasons.append("the approach meets the object")
-                continue
-            if not reach_model.path_free(r.q):  # as the path planner will check it
-                reasons.append("the approach collides between its poses")
-                continue
-            follow = _sliding([k.X_WO.multiply(X_OG) for k in proposal.poses[1:]], X_WG,
-                              grasp.push)
-            if follow:
-                # carried, the object is in the hand, not where it stood
-                carry_bodies = tuple(b for b in _without_held(request.bodies)
-                                     if b.name not in request.touching)
-                carry = models.get(carry_bodies, (), max(grasp.width, 0.0), grasp)
-                axis = _free_axis(request, grasp)
-                keys = _subsample(list(zip(follow, proposal.poses[1:], strict=True)),
-                                  FEASIBILITY_POSES)
-                bad = next(((k, f) for k, (X, key) in enumerate(keys)
-                            if not (f := _reachable(models, carry, X, (r.q[-1], request.q_start),
-                                                    rng, axis, air=not key.touching)).success),
-                           None)
-                if bad is not None:
-                    reasons.append(f"carrying: key pose {bad[0]}: {bad[1].reason}")
-                    continue
-                # then the whole way, as the follow will solve it: from the grasp, each
-                # pose seeded from the last (a few separate poses can each be reachable
-                # while no one arm motion passes through them all)
-                dense, air, wet, times = _dense(proposal.poses, X_OG)
-                dense, dry = _sliding(dense, X_WG, grasp.push), _dry(air, wet)
+            # then the whole way, as the follow will solve it: from the grasp, each
+            # pose seeded from the last (a few separate poses can each be reachable
+            # while no one arm motion passes through them all)
+            dense, air, wet, times, joined = _dense(proposal.poses, X_OG)
+            dense, dry = _sliding(dense, X_WG, grasp.push), _dry(air, wet)
+            q_carry, why, reached = _follow_ik(models, carry, dense, r.q[-1], rng,
+                                               free_axis=axis, wet=wet, X_OG=X_OG,
+                                               air=dry)
+            if why and axis is not None and any(wet):  # as the follow falls back
                 q_carry, why, reached = _follow_ik(models, carry, dense, r.q[-1], rng,
-                                                   free_axis=axis, wet=wet, X_OG=X_OG,
-                                                   air=dry)
-                if why and axis is not None and any(wet):  # as the follow falls back
-                    q_carry, why, reached = _follow_ik(models, carry, dense, r.q[-1], rng,
-                                                       free_axis=axis, air=dry)
-                if why:
-                    reasons.append(f"carrying: {why}")
+                                                   free_axis=axis, air=dry)
+            if why:
+                reasons.append(f"carrying: {why}")
+                continue
+            # With the object in the hand, filled in as the follow fills it in, the
+            # carry must clear the kitchen too (fork seed 1, stop 18: the arm passed,
+            # the fork's model did not; the follow refused it after the pinch).
+            if not grasp.push:
+                in_hand = (*carry_bodies, _in_hand(request, X_OG))
+                q_in, air_in, wet_in, _, joined_in = _fill_in(
+                    models, carry, reached, air, wet, times, q_carry, rng, joined=joined)
+                held = models.get(in_hand, (), max(grasp.width, 0.0))
+                if not _held_free(held, q_in, air_in, over_jumps=False, joined=joined_in):
+                    reasons.append("carrying: with the object in the hand, the carry "
+                                   "collides")
                     continue
-                # With the object in the hand, filled in as the follow fills it in, the
-                # carry must clear the kitchen too (fork seed 1, stop 18: the arm passed,
-                # the fork's model did not; the follow refused it after the pinch).
-                if not grasp.push:
-                    in_hand = (*carry_bodies, _in_hand(request, X_OG))
-                    q_in, air_in, wet_in, _ = _fill_in(models, carry, reached, air, wet,
-                                                       times, q_carry, rng)
-                    if not _held_free(models.get(in_hand, (), max(grasp.width, 0.0)), q_in,
-                                      air_in, over_jumps=False):
-                        reasons.append("carrying: with the object in the hand, the carry "
-                                       "collides")
-                        continue
-                    if not _kept_out(_stream_model(request, in_hand, grasp.width, models),
-                                     q_in, air_in, wet_in, over_jumps=False):
-                        reasons.append("carrying: rinsed, the object passes under the stream "
-                                       "again")
-                        continue
-            else:
-                q_carry = None
-            # the grasp in the request's frame (the start pose is never tilted)
-            X_OG = X_ref.inverse().multiply(X_WO).multiply(X_OG)
-            logger.info("reach: proposal %s, turn %.0f deg, taken at pair %d (before it: %s)",
-                        proposal.variant, np.degrees(proposal.turn), tried,
-                        _counted(reasons) or "none")
-            return IkPlan(request.step, np.asarray(r.q), replace(grasp, X_OG=X_OG), tried=tried,
-                          carry=(proposal.variant, q_carry) if q_carry is not None else ())
+                if not _kept_out(_stream_model(request, in_hand, grasp.width, models),
+                                 q_in, air_in, wet_in, over_jumps=False, joined=joined_in):
+                    reasons.append("carrying: rinsed, the object passes under the stream "
+                                   "again")
+                    continue
+                # the way the planner is left must exist, with the object in the hand
+                if any(rrt_connect(held, q_in[k - 1], q_in[k], rng=rng) is None
+                       for k in range(1, len(q_in)) if joined_in[k]):
+                    reasons.append("carrying: no way with the object in the hand from "
+                                   "the water to where it is set down")
+                    continue
+        else:
+            q_carry = None
+        # the grasp in the request's frame (the start pose is never tilted)
+        X_OG = X_ref.inverse().multiply(X_WO).multiply(X_OG)
+        logger.info("reach: proposal %s, turn %.0f deg, taken at pair %d (before it: %s)",
+                    proposal.variant, np.degrees(proposal.turn), tried,
+                    _counted(reasons) or "none")
+        return IkPlan(request.step, np.asarray(r.q), replace(grasp, X_OG=X_OG), tried=tried,
+                      carry=(proposal.variant, q_carry) if q_carry is not None else ())
     return IkPlan(request.step, failure="motion planning: no proposal lets the arm "
                   f"{request.label} ({tried} tried: {_counted(reasons, 3) or 'no proposal'})",
                   tried=tried)
@@ -335,13 +344,15 @@ def _dense(key_poses, X_OG: RigidTransform, step: float = 0.03, turn: float = 0.
     """The tcp poses along the object's key poses, with poses interpolated between them so
     that no two follow each other more than `step` m or `turn` rad apart (IK seeded from
     the last answer then stays on one branch), which of them are in the air, which in the
-    water, and the demonstration's time at each."""
-    out, air, wet, times = [], [], [], []
+    water, the demonstration's time at each, and which are `joined` (the way to them is
+    the motion planner's: nothing is interpolated on it)."""
+    out, air, wet, times, joined = [], [], [], [], []
     for k, (a, b) in enumerate(zip(key_poses[:-1], key_poses[1:], strict=True)):
         d = np.linalg.norm(b.X_WO.translation() - a.X_WO.translation())
         angle = a.X_WO.rotation().InvertAndCompose(b.X_WO.rotation()).ToAngleAxis().angle()
-        n = max(1, int(np.ceil(max(d / step, angle / turn))))
+        n = 1 if b.joined else max(1, int(np.ceil(max(d / step, angle / turn))))
         for i in range(n):
+            joined.append(a.joined and i == 0)
             out.append(interpolate(a.X_WO, b.X_WO, i / n).multiply(X_OG))
             air.append("environment" not in a.touching or (i > 0 and "environment" not in
                                                            b.touching))
@@ -352,12 +363,13 @@ def _dense(key_poses, X_OG: RigidTransform, step: float = 0.03, turn: float = 0.
             air.append("environment" not in b.touching)
             wet.append("water" in b.touching)
             times.append(b.time)
+            joined.append(b.joined)
     if len(key_poses) == 1:
         out = [key_poses[0].X_WO.multiply(X_OG)]
         air, wet = ["environment" not in key_poses[0].touching], ["water" in
                                                                   key_poses[0].touching]
-        times = [key_poses[0].time]
-    return out, air, wet, times
+        times, joined = [key_poses[0].time], [False]
+    return out, air, wet, times, joined
 
 
 def _dry(air: list, wet: list) -> list:
@@ -445,14 +457,18 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
     checked, q_checked = request.carry or (None, None)
     # the one the reach checked first, from the configurations it found
     proposals = sorted(proposals[:MAX_TRIES], key=lambda p: p.variant != checked)
+    # the freed ones (`freed`) only where no other is clear, unless the reach checked one
+    freed_ = [p for p in proposals if p.free and p.variant != checked]
+    proposals = [p for p in proposals if not p.free or p.variant == checked]
     axis = _free_axis(request, grasp)
     # A bowl keeps its turn in the water where some proposal lets it (`_follow_ik`); where
     # none does, it turns freely: the stream may then miss part of its wall, but it is rinsed.
     in_water = axis is not None and any("water" in k.touching for p in proposals
                                         for k in p.poses)
     tried = 0
-    for keep_turn in (True, False) if in_water else (False,):
-        if in_water and not keep_turn:
+    passes = [(True, proposals), (False, proposals)] if in_water else [(False, proposals)]
+    for keep_turn, batch in passes + ([(False, freed_)] if freed_ else []):
+        if in_water and not keep_turn and batch is proposals:
             logger.info("follow: no proposal lets the bowl keep its turn in the water (%d "
                         "tried; first: %s); its turn is free", len(reasons), reasons[0])
         # (branch changes, proposal, plan) of the carries that are clear, joined fewest
@@ -460,10 +476,10 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
         # detour off the demonstrated path (bowl seed 8: eleven, 547 configurations added
         # to 129, where the pour's scaled turn had none)
         clear = []
-        for proposal in proposals:
+        for proposal in batch:
             tried += 1
             X_OG = proposal.grip().multiply(grasp.X_OG)
-            poses, air, wet, times = _dense(proposal.poses, X_OG)
+            poses, air, wet, times, joined = _dense(proposal.poses, X_OG)
             poses = _sliding(poses, poses[0], grasp.push)
             seeds = q_checked if (proposal.variant == checked and q_checked is not None
                                   and len(q_checked) == len(poses)) else None
@@ -480,17 +496,19 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
                 reached = [model.X_WG(qi) for qi in q]
             if q is not None:
                 # between the poses reached (turned about the free axis as the IK chose)
-                q, q_air, q_wet, q_times = _fill_in(models, model, reached, air, wet, times, q,
-                                                    rng)
+                q, q_air, q_wet, q_times, q_joined = _fill_in(models, model, reached, air, wet,
+                                                              times, q, rng, joined=joined)
                 plan = IkPlan(request.step, q, grasp, tried=tried, air=q_air, wet=q_wet,
-                              times=q_times, kept_turn=keep_turn and any(wet))
+                              times=q_times, kept_turn=keep_turn and any(wet),
+                              joined=q_joined if any(q_joined) else ())
                 if not _carried_free(request, plan, models, over_jumps=False):
                     # the object itself meets the kitchen on this proposal (cup seed 1:
                     # lowered under the stream, it crossed the sink's rim 1 mm off); the
                     # next may not
                     why = "the held object collides while it is carried"
                 elif not _kept_out(_stream_model(request, request.bodies, grasp.width, models),
-                                   plan.q, plan.air, plan.wet, over_jumps=False):
+                                   plan.q, plan.air, plan.wet, over_jumps=False,
+                                   joined=plan.joined):
                     why = "rinsed, the held object passes under the stream again"
                 else:
                     clear.append((_branch_changes(plan.q), proposal, plan))
@@ -524,27 +542,32 @@ def _branch_changes(q) -> int:
 
 
 def _fill_in(models: _Models, model, poses: list, air: list, wet: list, times: list,
-             q: np.ndarray, rng, depth: int = FILL_DEPTH) -> tuple[np.ndarray, tuple, tuple,
-                                                                    tuple]:
+             q: np.ndarray, rng, depth: int = FILL_DEPTH, joined=None) -> tuple:
     """The follow's configurations with the tcp pose halfway between two added wherever the
     straight joint segment between their answers collides: each answer is clear, the way
     between them need not be (the path planner's fine check refused the home bowl's carry
     there). `poses` are the tcp poses the answers reach, so the halfway pose between two of
     them is a whole pose, turned as they are. It is solved from the step's start, and each
     half is split again, `depth` times at most; a step still colliding then is left for the
-    fine check to refuse. Steps that are clear are not touched. Returns (q, air, wet, times):
-    an added configuration is in the air (in the water) where both ends of its step are, at
-    times evenly between theirs."""
+    fine check to refuse. Steps that are clear are not touched, nor those to a `joined`
+    configuration (RRT-Connect's, `_join_jumps`). Returns (q, air, wet, times, joined): an
+    added configuration is in the air (in the water) where both ends of its step are, at
+    times evenly between theirs, and not joined."""
+    joined = list(joined) if joined is not None else [False] * len(q)
     out_q, out_air, out_wet, out_times = [np.asarray(q[0])], [air[0]], [wet[0]], [times[0]]
+    out_joined = [joined[0]]
     for k in range(1, len(q)):
-        steps = _split(models, model, poses[k - 1], poses[k], np.asarray(q[k - 1]),
-                       np.asarray(q[k]), air[k - 1] and air[k], rng, depth)
+        steps = [(np.asarray(q[k]), air[k])] if joined[k] else _split(
+            models, model, poses[k - 1], poses[k], np.asarray(q[k - 1]), np.asarray(q[k]),
+            air[k - 1] and air[k], rng, depth)
         added_wet, added_times = _between(wet, times, k, len(steps) - 1)
         out_q += [c for c, _ in steps[:-1]] + [np.asarray(q[k])]
         out_air += [a for _, a in steps[:-1]] + [air[k]]
         out_wet += added_wet + [wet[k]]
         out_times += added_times + [times[k]]
-    return np.asarray(out_q), tuple(out_air), tuple(out_wet), tuple(out_times)
+        out_joined += [False] * (len(steps) - 1) + [joined[k]]
+    return (np.asarray(out_q), tuple(out_air), tuple(out_wet), tuple(out_times),
+            tuple(out_joined))
 
 
 def _between(wet, times, k: int, n: int) -> tuple[list, list]:
@@ -704,8 +727,9 @@ def _backs_out(model, q_a, q_b, step: float = 0.01) -> bool:
 
 
 def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
-    """The follow's configurations with every jump over MAX_JUMP replaced by an RRT-Connect
-    path, planned with the object in the hand (in the air, where such jumps happen)."""
+    """The follow's configurations with every jump over MAX_JUMP, and every step to a
+    `joined` configuration (the planner's way from the water, `freed`), replaced by an
+    RRT-Connect path planned with the object in the hand (in the air, where these are)."""
     held = models.get(request.bodies, request.touching, plan.grasp.width)
     # once the rinsed object is out of the stream, the joins keep it out
     stream = _stream_model(request, request.bodies, plan.grasp.width, models)
@@ -717,7 +741,7 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
     joined = []
     for k in range(1, len(plan.q)):
         a, b = np.asarray(plan.q[k - 1]), np.asarray(plan.q[k])
-        if _jumps(a, b):
+        if _jumps(a, b) or (plan.joined and plan.joined[k]):
             link = rrt_connect(stream if out is not None and k - 1 >= out else held, a, b,
                                rng=rng)
             if link is None:
@@ -736,7 +760,7 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
         logger.info("follow: RRT-Connect joins the branch changes before configurations %s "
                     "of %d", ", ".join(joined), len(plan.q))
     return replace(plan, q=np.asarray(q), air=tuple(air), wet=tuple(q_wet),
-                   times=tuple(q_times) if plan.times else ())
+                   times=tuple(q_times) if plan.times else (), joined=())
 
 
 def _carried_free(request, plan: IkPlan, models: _Models, over_jumps: bool = True) -> bool:
@@ -745,7 +769,7 @@ def _carried_free(request, plan: IkPlan, models: _Models, over_jumps: bool = Tru
     are not checked: before `_join_jumps` replaces them by RRT-Connect paths planned with
     the object in the hand, their straight segments are not the way the arm goes."""
     held = models.get(request.bodies, request.touching, plan.grasp.width)
-    return _held_free(held, plan.q, plan.air, over_jumps)
+    return _held_free(held, plan.q, plan.air, over_jumps, plan.joined)
 
 
 def _stream_model(request, bodies: tuple, width: float, models: _Models):
@@ -767,7 +791,7 @@ def _out_of_stream(stream, q, air, wet) -> int | None:
                 None)
 
 
-def _kept_out(stream, q, air, wet, over_jumps: bool = True) -> bool:
+def _kept_out(stream, q, air, wet, over_jumps: bool = True, joined=()) -> bool:
     """Once out of the stream after its rinse (`_out_of_stream`), the held object stays out
     of it, and clear of the kitchen, wherever it is in the air (`_held_free` in the model
     `stream`): bowl seed 4 was emptied, then carried under the running water again on the
@@ -775,15 +799,18 @@ def _kept_out(stream, q, air, wet, over_jumps: bool = True) -> bool:
     out = _out_of_stream(stream, q, air, wet)
     if out is None:
         return True
-    return _held_free(stream, np.asarray(q)[out:], tuple(air)[out:], over_jumps)
+    return _held_free(stream, np.asarray(q)[out:], tuple(air)[out:], over_jumps,
+                      tuple(joined)[out:])
 
 
-def _held_free(held, q, air, over_jumps: bool = True) -> bool:
+def _held_free(held, q, air, over_jumps: bool = True, joined=()) -> bool:
     """`_carried_free` in the planning model `held` (the object in the hand): the runs of
-    configurations `q` in the `air`, each checked along its straight segments."""
+    configurations `q` in the `air`, each checked along its straight segments; with
+    `over_jumps` False, not over the jumps nor the steps to `joined` configurations (their
+    way is RRT-Connect's)."""
     q = np.asarray(q)
     cut = [k for k in range(1, len(q)) if not air[k] or not air[k - 1]
-           or (not over_jumps and _jumps(q[k - 1], q[k]))]
+           or (not over_jumps and (_jumps(q[k - 1], q[k]) or (joined and joined[k])))]
     runs = np.split(np.arange(len(q)), cut)
     return all(held.path_free(q[run]) for run in runs if len(run) and air[run[0]])
 

@@ -19,7 +19,14 @@ can be out of the arm's reach, or the grasp on a bowl's rim can face away from t
 - lower under the stream, while the object is in the water: the water still falls on the
   same spot (a hand holding a bowl's rim 17 cm under the outlet, where the human's did,
   meets the spout); on the way in and out the drop ramps in near the stream only, so the
-  dish is not lowered into the counter it crosses.
+  dish is not lowered into the counter it crosses;
+- last, and only where none of the above can be carried, the way from the water to where
+  the object is set down left to the planner: the poses after the rinse that touch nothing
+  are dropped, up to the descent onto the support (those within DESCENT_RADIUS of where it
+  is set down), and the motion planner joins the two with the object in the hand. The
+  contacts stay as shown; the demonstration's way between them does not (the fork's shake
+  and its way to the rack under the spout's tip: a pinch from above meets the counter in
+  the one and the spout in the other, at every grasp).
 
 The first proposal is always the demonstration itself; the rest follow in order of how
 little they change it (a grip elsewhere on a symmetric rim counts as almost no change).
@@ -50,6 +57,8 @@ TURN_WEIGHT = 0.05  # of a turn about the symmetry axis in `Proposal.change`, pe
 # m from the stream's axis (horizontally) within which all of a drop applies, and beyond
 # which none does: the dish goes lower over the sink only, not while it crosses the counter
 DROP_NEAR, DROP_FAR = 0.12, 0.22
+DESCENT_RADIUS = 0.10  # m: the poses this near (horizontally) where the object is set down
+FREE_WEIGHT = 4.0  # in `Proposal.change`: more than any other change
 
 
 @dataclass(frozen=True)
@@ -59,6 +68,8 @@ class KeyPose:
     time: float
     X_WO: RigidTransform
     touching: tuple = ()  # e.g. ("environment",), ("water",)
+    # the way here from the pose before is the motion planner's, not the demonstration's
+    joined: bool = False
 
 
 @dataclass(frozen=True)
@@ -72,6 +83,7 @@ class Proposal:
     tilt: tuple = (0.0, 0.0)  # rad about the object's x and y axes, in the air
     scale: float = 1.0  # of the turn where it touches nothing, from where a contact left it
     drop: float = 0.0  # m lower while the object is in the water
+    free: bool = False  # the way from the water to the support is the planner's (`freed`)
 
     @property
     def change(self) -> float:
@@ -79,7 +91,8 @@ class Proposal:
         axis changes nothing the task sees, only where the hand holds the rim, so it
         weighs little: every grip round the rim comes before a tilt."""
         return (TURN_WEIGHT * abs(np.arctan2(np.sin(self.turn), np.cos(self.turn)))
-                + sum(map(abs, self.tilt)) + 2.0 * (1.0 - self.scale) + 3.0 * self.drop)
+                + sum(map(abs, self.tilt)) + 2.0 * (1.0 - self.scale) + 3.0 * self.drop
+                + FREE_WEIGHT * self.free)
 
     @property
     def moves_stream(self) -> bool:
@@ -91,8 +104,9 @@ class Proposal:
     @property
     def variant(self) -> tuple:
         """What the proposal changes besides the grip round the symmetry axis (which a
-        chosen grasp already holds): its tilt, the share of the turn and the drop."""
-        return (tuple(np.round(self.tilt, 9)), self.scale, self.drop)
+        chosen grasp already holds): its tilt, the share of the turn, the drop and whether
+        the way from the water is the planner's."""
+        return (tuple(np.round(self.tilt, 9)), self.scale, self.drop, self.free)
 
     def grip(self) -> RigidTransform:
         """X_OO': the frame the grasp is given in, turned about the symmetry axis."""
@@ -179,7 +193,35 @@ def propose(poses: list[KeyPose], symmetry: str, centre_O=(0.0, 0.0, 0.03),
             new.append(KeyPose(k.time, X, k.touching))
         else:
             out += [Proposal(tuple(new), float(turn), angles, factor, drop) for turn in turns]
-    return sorted(out, key=lambda p: (p.moves_stream, p.change))
+    if (way := freed(poses)) is not None:
+        out += [Proposal(tuple(way), float(turn), free=True) for turn in turns]
+    return sorted(out, key=lambda p: (p.free, p.moves_stream, p.change))
+
+
+def freed(poses: list[KeyPose]) -> list[KeyPose] | None:
+    """The poses with those after the last in the water that touch nothing dropped, up to
+    the descent onto the support the object is set down on next (the poses within
+    DESCENT_RADIUS of it, horizontally); the first of the descent is `joined` (the motion
+    planner's way from the water). None where there is no water, no support after it, or
+    nothing in between to drop."""
+    wet = [i for i, k in enumerate(poses) if "water" in k.touching]
+    if not wet:
+        return None
+    last = wet[-1]
+    down = next((i for i in range(last + 1, len(poses))
+                 if "environment" in poses[i].touching), None)
+    if down is None:
+        return None
+    p_down = poses[down].X_WO.translation()[:2]
+    first = down
+    while first - 1 > last and not poses[first - 1].touching and np.hypot(
+            *(poses[first - 1].X_WO.translation()[:2] - p_down)) <= DESCENT_RADIUS:
+        first -= 1
+    if first == last + 1:
+        return None
+    k = poses[first]
+    return [*poses[:last + 1], KeyPose(k.time, k.X_WO, k.touching, joined=True),
+            *poses[first + 1:]]
 
 
 def _drop_fraction(t: float, wet: list, lift: float | None, down: float | None) -> float:
