@@ -435,12 +435,12 @@ def test_a_grasp_is_taken_only_if_the_whole_carry_is_free(box_scene, tmp_path):
 
 def test_where_no_carry_is_clear_the_way_from_the_water_to_the_support_is_the_planners(
         box_scene, tmp_path):
-    """Rinsed 15 cm above its table, then carried 25 cm sideways through a block that only
-    the cube's underside meets, and set down: the demonstration's way is refused, so the
-    reach takes the last proposal (`freed`), whose way from the water to the descent onto
-    the support is RRT-Connect's, and the follow carries it so: out of the water, round the
-    block with the cube in the hand, down as shown. Without the block the demonstration's
-    way is taken."""
+    """Rinsed 15 cm above its table, out of the water, then carried sideways through a
+    block that only the cube's underside meets, and set down: the demonstration's way is
+    refused, so the reach takes the last proposal (`freed`), whose way from the way out of
+    the water to the descent onto the support is RRT-Connect's, and the follow carries it
+    so: round the block with the cube in the hand, down as shown. Without the block the
+    demonstration's way is taken."""
     root, cube, X_WO = box_scene
     block = _box_body(tmp_path, "block", [0.04, 0.04, 0.02],
                       X_WO.translation() + [0.0, 0.125, 0.15])
@@ -449,6 +449,7 @@ def test_where_no_carry_is_clear_the_way_from_the_water_to_the_support_is_the_pl
     R, p = X_WO.rotation(), X_WO.translation()
     poses = (KeyPose(0.0, X_WO, ("environment",)),
              KeyPose(1.0, RigidTransform(R, p + [0.0, 0.0, 0.15]), ("water",)),
+             KeyPose(1.5, RigidTransform(R, p + [0.0, 0.03, 0.15])),
              KeyPose(2.0, RigidTransform(R, p + [0.0, 0.125, 0.15])),
              KeyPose(3.0, RigidTransform(R, p + [0.0, 0.25, 0.15])),
              KeyPose(4.0, RigidTransform(R, p + [0.0, 0.25, 0.02]), ("environment",)))

@@ -241,8 +241,8 @@ def test_tilts_that_move_the_stream_off_the_spot_are_dropped(demo):
     high = np.array([0.0, 0.0, 0.25])
     out = propose(demo, "z", centre_O=high, stream_xy=tuple(STREAM_XY))
     every = propose(demo, "z", centre_O=high, stream_xy=None)
-    assert len(every) == TURN_STEPS * (1 + 2 * len(TILTS) + len(SCALES) + len(DROPS) + 1)
-    assert 2 * TURN_STEPS <= len(out) < len(every)
+    assert len(every) == TURN_STEPS * (1 + 2 * len(TILTS) + len(SCALES) + len(DROPS))
+    assert TURN_STEPS <= len(out) < len(every)
     _same_poses(demo, out[0].poses)
     assert out[0].turn == 0.0 and not any(out[0].tilt)
     assert sum(not any(p.tilt) and p.scale == 1.0 and not p.drop and not p.free
@@ -264,7 +264,7 @@ def test_pose_proposer_system(demo, symmetry, tilt):
     assert step == 4
     expected = propose(demo, symmetry, stream_xy=tuple(STREAM_XY), tilt=tilt)
     assert len(out) == len(expected) == (
-        12 * (5 + len(SCALES) + len(DROPS) + 1) if symmetry == "z" else 2)
+        12 * (5 + len(SCALES) + len(DROPS)) if symmetry == "z" else 1)
     for a, b in zip(out, expected, strict=True):
         assert a.variant == b.variant and a.turn == b.turn
         _same_poses(b.poses, a.poses)
@@ -277,7 +277,7 @@ def test_a_follow_is_offered_no_turns(demo):
     context = proposer.CreateDefaultContext()
     proposer.GetInputPort("request").FixValue(context, _request(demo, "z", kind="follow"))
     _, out = proposer.GetOutputPort("proposals").Eval(context)
-    assert len(out) == 5 + len(SCALES) + len(DROPS) + 1 and all(p.turn == 0.0 for p in out)
+    assert len(out) == 5 + len(SCALES) + len(DROPS) and all(p.turn == 0.0 for p in out)
 
 
 def test_pose_proposer_without_poses():
@@ -335,33 +335,42 @@ def test_every_grip_round_the_rim_comes_before_a_tilt(proposals):
     assert all(plain[:n]) and (not tilt or not plain[n])
 
 
+
+def _long_way(demo) -> list[KeyPose]:
+    """The washed bowl with a longer way from the water to the rack: out of the stream, up
+    and across, then above the rack and down into it."""
+    R = demo[-1].X_WO.rotation()
+    rack = demo[-1].X_WO.translation()
+    return [*demo[:4],
+            KeyPose(4.5, RigidTransform(RollPitchYaw(0.6, 0.1, 0.3), [*STREAM_XY + [0.06, 0.0],
+                                                                     1.05])),
+            demo[4],
+            KeyPose(6.5, RigidTransform(R, rack + [0.0, 0.0, 0.1])),
+            demo[5]]
+
+
 @pytest.mark.parametrize("symmetry, tilt", [("z", True), ("none", True), ("none", False)])
 def test_last_the_way_from_the_water_to_the_support_is_left_to_the_planner(demo, symmetry,
                                                                            tilt):
     """After every other proposal (one per grip round the rim), the demonstration with the
-    poses after the rinse that touch nothing dropped, up to the descent onto the support
-    (within DESCENT_RADIUS of where the dish is set down): the first pose after the gap is
-    `joined`, the way to it the motion planner's. The contacts are the demonstration's.
-    Without water, or with nothing between the water and the support, there is none."""
-    out = propose(demo, symmetry, centre_O=CENTRE_O, stream_xy=tuple(STREAM_XY), tilt=tilt)
+    poses after the rinse that touch nothing dropped, but for the first (the way out of the
+    stream), up to the descent onto the support (within DESCENT_RADIUS of where the dish is
+    set down): the first of the descent is `joined`, the way to it the motion planner's.
+    The contacts are the demonstration's. Without water, or with nothing between the way
+    out of the water and the descent, there is none."""
+    way = _long_way(demo)
+    out = propose(way, symmetry, centre_O=CENTRE_O, stream_xy=tuple(STREAM_XY), tilt=tilt)
     free = [p for p in out if p.free]
     assert len(free) == (TURN_STEPS if symmetry == "z" else 1)
     assert out[-len(free):] == free and all(p.change >= FREE_WEIGHT for p in free)
-    last_wet = max(i for i, k in enumerate(demo) if "water" in k.touching)
     for p in free:
-        _same_poses(demo[:last_wet + 1], p.poses[:last_wet + 1])
-        assert not any(q.joined for q in p.poses[:last_wet + 1])
-        # the demo's pose after the water is 11 cm from where it is set down: dropped
-        joined = p.poses[last_wet + 1]
-        assert joined.joined and joined.time == demo[-1].time and joined.touching == ENV
-        np.testing.assert_allclose(joined.X_WO.GetAsMatrix4(), demo[-1].X_WO.GetAsMatrix4())
-        assert len(p.poses) == len(demo) - 1
-    # a pose above where it is set down is kept as the descent, and the first joined
-    above = KeyPose(6.5, RigidTransform(demo[-1].X_WO.rotation(),
-                                        demo[-1].X_WO.translation() + [0.0, 0.0, 0.1]))
-    way = freed([*demo[:-1], above, demo[-1]])
-    assert [k.time for k in way] == [k.time for k in demo[:last_wet + 1]] + [6.5, 7.0]
-    assert way[-2].joined and not way[-1].joined
+        # up to the way out of the water as shown; the pose at 5.5 s (11 cm from the rack)
+        # dropped; from above the rack, as shown, the first joined
+        assert [k.time for k in p.poses] == [0.0, 1.5, 3.0, 4.0, 4.5, 6.5, 7.0]
+        _same_poses(way[:5], p.poses[:5])
+        _same_poses(way[6:], [KeyPose(k.time, k.X_WO, k.touching) for k in p.poses[5:]])
+        assert [k.joined for k in p.poses] == [False] * 5 + [True, False]
+    assert not any(k.joined for p in out if not p.free for k in p.poses)
+    assert freed(demo) is None  # its one pose after the water is the way out
     assert freed([KeyPose(k.time, k.X_WO, () if "water" in k.touching else k.touching)
-                  for k in demo]) is None
-    assert freed([*demo[:last_wet + 1], demo[-1]]) is None
+                  for k in way]) is None

@@ -305,8 +305,12 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                     reasons.append("carrying: rinsed, the object passes under the stream "
                                    "again")
                     continue
-                # the way the planner is left must exist, with the object in the hand
-                if any(rrt_connect(held, q_in[k - 1], q_in[k], rng=rng) is None
+                # the way the planner is left must exist, with the object in the hand,
+                # planned as the follow's join will plan it
+                stream = _stream_model(request, in_hand, grasp.width, models)
+                out = _out_of_stream(stream, q_in, air_in, wet_in)
+                if any(rrt_connect(_join_model(held, stream, out, k), q_in[k - 1], q_in[k],
+                                   rng=rng) is None
                        for k in range(1, len(q_in)) if joined_in[k]):
                     reasons.append("carrying: no way with the object in the hand from "
                                    "the water to where it is set down")
@@ -512,8 +516,10 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
                     why = "rinsed, the held object passes under the stream again"
                 else:
                     clear.append((_branch_changes(plan.q), proposal, plan))
-                    if clear[-1][0] == 0:
-                        break  # nothing to join: no other can do better
+                    if clear[-1][0] == 0 or proposal.free:
+                        # nothing to join: no other can do better; or the reach checked the
+                        # way left to the planner, after every other proposal failed there
+                        break
                     continue
             reasons.append(why)
         for changes, proposal, plan in sorted(clear, key=lambda c: c[0]):  # stable
@@ -742,8 +748,7 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
     for k in range(1, len(plan.q)):
         a, b = np.asarray(plan.q[k - 1]), np.asarray(plan.q[k])
         if _jumps(a, b) or (plan.joined and plan.joined[k]):
-            link = rrt_connect(stream if out is not None and k - 1 >= out else held, a, b,
-                               rng=rng)
+            link = rrt_connect(_join_model(held, stream, out, k), a, b, rng=rng)
             if link is None:
                 return None
             added_wet, added_times = _between(wet, times, k, len(link) - 2)
@@ -761,6 +766,13 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
                     "of %d", ", ".join(joined), len(plan.q))
     return replace(plan, q=np.asarray(q), air=tuple(air), wet=tuple(q_wet),
                    times=tuple(q_times) if plan.times else (), joined=())
+
+
+def _join_model(held, stream, out: int | None, k: int):
+    """The model RRT-Connect joins configurations k - 1 and k in: with the stream, once the
+    rinsed object is out of it (from configuration `out`, `_out_of_stream`), so that the
+    join keeps it out; with the object in the hand (`held`) before."""
+    return stream if out is not None and k - 1 >= out else held
 
 
 def _carried_free(request, plan: IkPlan, models: _Models, over_jumps: bool = True) -> bool:

@@ -21,9 +21,10 @@ can be out of the arm's reach, or the grasp on a bowl's rim can face away from t
   meets the spout); on the way in and out the drop ramps in near the stream only, so the
   dish is not lowered into the counter it crosses;
 - last, and only where none of the above can be carried, the way from the water to where
-  the object is set down left to the planner: the poses after the rinse that touch nothing
-  are dropped, up to the descent onto the support (those within DESCENT_RADIUS of where it
-  is set down), and the motion planner joins the two with the object in the hand. The
+  the object is set down left to the planner: of the poses after the rinse that touch
+  nothing, the first (the demonstration's way out of the stream) is kept and the rest are
+  dropped, up to the descent onto the support (those within DESCENT_RADIUS of where it is
+  set down); the motion planner joins the two with the object in the hand. The
   contacts stay as shown; the demonstration's way between them does not (the fork's shake
   and its way to the rack under the spout's tip: a pinch from above meets the counter in
   the one and the spout in the other, at every grasp).
@@ -199,11 +200,12 @@ def propose(poses: list[KeyPose], symmetry: str, centre_O=(0.0, 0.0, 0.03),
 
 
 def freed(poses: list[KeyPose]) -> list[KeyPose] | None:
-    """The poses with those after the last in the water that touch nothing dropped, up to
-    the descent onto the support the object is set down on next (the poses within
-    DESCENT_RADIUS of it, horizontally); the first of the descent is `joined` (the motion
-    planner's way from the water). None where there is no water, no support after it, or
-    nothing in between to drop."""
+    """The poses with those after the last in the water that touch nothing dropped, but
+    for the first (out of the stream as the demonstration left it: the planner's way, from
+    there, keeps out of it), up to the descent onto the support the object is set down on
+    next (the poses within DESCENT_RADIUS of it, horizontally); the first of the descent is
+    `joined` (the motion planner's way). None where there is no water, no support after
+    it, or nothing in between to drop."""
     wet = [i for i, k in enumerate(poses) if "water" in k.touching]
     if not wet:
         return None
@@ -217,10 +219,10 @@ def freed(poses: list[KeyPose]) -> list[KeyPose] | None:
     while first - 1 > last and not poses[first - 1].touching and np.hypot(
             *(poses[first - 1].X_WO.translation()[:2] - p_down)) <= DESCENT_RADIUS:
         first -= 1
-    if first == last + 1:
+    if first <= last + 2:
         return None
     k = poses[first]
-    return [*poses[:last + 1], KeyPose(k.time, k.X_WO, k.touching, joined=True),
+    return [*poses[:last + 2], KeyPose(k.time, k.X_WO, k.touching, joined=True),
             *poses[first + 1:]]
 
 
