@@ -41,7 +41,7 @@ from dishwash.manipulation.motion import (
 )
 from dishwash.manipulation.perception import SceneObservation
 from dishwash.manipulation.planning import solve_ik
-from dishwash.manipulation.proposals import KeyPose, propose
+from dishwash.manipulation.proposals import OVER, KeyPose, propose
 from dishwash.world.fr3 import Q_READY
 
 
@@ -420,7 +420,7 @@ def test_a_grasp_is_taken_only_if_the_whole_carry_is_free(box_scene, tmp_path):
             assert plan.failure is None
             # the carry it checked goes to the follow, which starts from it
             checked, q_carry = plan.carry
-            assert checked == ((0.0, 0.0), 1.0, 0.0, False) and q_carry.shape[1] == 7
+            assert checked == ((0.0, 0.0), 1.0, 0.0, False, 0.0) and q_carry.shape[1] == 7
             follow = PlanRequest(step=2, kind="follow", q_start=plan.q[-1], bodies=(table,),
                                  poses=poses, grasps=(plan.grasp,), carry=plan.carry,
                                  label="carry")
@@ -433,14 +433,18 @@ def test_a_grasp_is_taken_only_if_the_whole_carry_is_free(box_scene, tmp_path):
             assert plan.failure is not None and "carrying: in collision" in plan.failure
 
 
-def test_where_no_carry_is_clear_the_way_from_the_water_to_the_support_is_the_planners(
-        box_scene, tmp_path):
+@pytest.mark.parametrize("lifts", [OVER, ()], ids=["lifted over", "the planner's way"])
+def test_where_no_carry_is_clear_another_way_from_the_water_to_the_support_is_taken(
+        box_scene, tmp_path, monkeypatch, lifts):
     """Rinsed 15 cm above its table, out of the water, then carried sideways through a
     block that only the cube's underside meets, and set down: the demonstration's way is
-    refused, so the reach takes the last proposal (`freed`), whose way from the way out of
-    the water to the descent onto the support is RRT-Connect's, and the follow carries it
-    so: round the block with the cube in the hand, down as shown. Without the block the
-    demonstration's way is taken."""
+    refused, so the reach takes the next proposal (`freed`): lifted OVER[0] above, carried
+    across and let down onto the descent; without the lifts, the planner's way
+    (RRT-Connect's, round the block with the cube in the hand). The follow carries it so,
+    and the path planner passes it. Without the block the demonstration's way is taken."""
+    import dishwash.manipulation.proposals as proposals_module
+
+    monkeypatch.setattr(proposals_module, "OVER", lifts)
     root, cube, X_WO = box_scene
     block = _box_body(tmp_path, "block", [0.04, 0.04, 0.02],
                       X_WO.translation() + [0.0, 0.125, 0.15])
@@ -454,7 +458,8 @@ def test_where_no_carry_is_clear_the_way_from_the_water_to_the_support_is_the_pl
              KeyPose(3.0, RigidTransform(R, p + [0.0, 0.25, 0.15])),
              KeyPose(4.0, RigidTransform(R, p + [0.0, 0.25, 0.02]), ("environment",)))
     proposals = propose(list(poses), "none", tilt=False)
-    assert [q.free for q in proposals] == [False, True]
+    assert [(q.free, q.over) for q in proposals] == [(False, 0.0), *((True, h) for h in lifts),
+                                                     (True, 0.0)]
     cube_body = MeshBody("cube", (str(root / "cube.obj"),), X_WO)
     for obstacles, demonstrated in (((), True), ((block,), False)):
         request = PlanRequest(step=1, kind="reach", q_start=Q_READY, touching=("cube",),
@@ -474,6 +479,11 @@ def test_where_no_carry_is_clear_the_way_from_the_water_to_the_support_is_the_pl
                           np.random.default_rng(1))
         assert carried.failure is None and carried.tried == 1 and carried.joined == ()
         assert _carried_free(follow, carried, models)  # every step, the joins' too
+        if lifts:  # through the lifted poses, the cube OVER[0] above the way out
+            tcp = np.array([models.get((), (), 0.0).X_WG(q).translation() for q in carried.q])
+            for y in (0.03, 0.25):
+                lifted = RigidTransform(R, p + [0.0, y, 0.15 + lifts[0]]).multiply(plan.grasp.X_OG)
+                assert np.linalg.norm(tcp - lifted.translation(), axis=1).min() < 0.01
         path = plan_path(follow, carried, models, np.random.default_rng(2))
         assert path.failure is None
         # out of the water first, and set down at the end, as shown

@@ -13,6 +13,7 @@ from dishwash.manipulation.proposals import (
     DROP_NEAR,
     DROPS,
     FREE_WEIGHT,
+    OVER,
     SCALES,
     TILTS,
     TURN_STEPS,
@@ -350,27 +351,44 @@ def _long_way(demo) -> list[KeyPose]:
 
 
 @pytest.mark.parametrize("symmetry, tilt", [("z", True), ("none", True), ("none", False)])
-def test_last_the_way_from_the_water_to_the_support_is_left_to_the_planner(demo, symmetry,
-                                                                           tilt):
-    """After every other proposal (one per grip round the rim), the demonstration with the
-    poses after the rinse that touch nothing dropped, but for the first (the way out of the
-    stream), up to the descent onto the support (within DESCENT_RADIUS of where the dish is
-    set down): the first of the descent is `joined`, the way to it the motion planner's.
-    The contacts are the demonstration's. Without water, or with nothing between the way
-    out of the water and the descent, there is none."""
+def test_last_another_way_from_the_water_to_the_support(demo, symmetry, tilt):
+    """After every other proposal (each once per grip round the rim), the demonstration with
+    the poses after the rinse that touch nothing dropped, but for the first (the way out of
+    the stream), up to the descent onto the support (within DESCENT_RADIUS of where the dish
+    is set down); between the two, lifted OVER above the higher of them and carried across
+    as it was held there; last, the motion planner's way (the descent's first pose
+    `joined`). The contacts are the demonstration's. Without water, or with nothing between
+    the way out of the water and the descent, there is none."""
     way = _long_way(demo)
     out = propose(way, symmetry, centre_O=CENTRE_O, stream_xy=tuple(STREAM_XY), tilt=tilt)
     free = [p for p in out if p.free]
-    assert len(free) == (TURN_STEPS if symmetry == "z" else 1)
-    assert out[-len(free):] == free and all(p.change >= FREE_WEIGHT for p in free)
+    turns = TURN_STEPS if symmetry == "z" else 1
+    assert len(free) == turns * (len(OVER) + 1) and out[-len(free):] == free
+    assert all(p.change >= FREE_WEIGHT for p in free)
+    assert sorted(p.over for p in free) == sorted([*OVER, 0.0] * turns)
+    assert all(not p.over for p in free[-turns:])  # the planner's way last
+    assert [p.change for p in free] == sorted(p.change for p in free)
+    top = max(way[4].X_WO.translation()[2], way[6].X_WO.translation()[2])
     for p in free:
         # up to the way out of the water as shown; the pose at 5.5 s (11 cm from the rack)
-        # dropped; from above the rack, as shown, the first joined
-        assert [k.time for k in p.poses] == [0.0, 1.5, 3.0, 4.0, 4.5, 6.5, 7.0]
+        # dropped; from above the rack, as shown
         _same_poses(way[:5], p.poses[:5])
-        _same_poses(way[6:], [KeyPose(k.time, k.X_WO, k.touching) for k in p.poses[5:]])
-        assert [k.joined for k in p.poses] == [False] * 5 + [True, False]
-    assert not any(k.joined for p in out if not p.free for k in p.poses)
-    assert freed(demo) is None  # its one pose after the water is the way out
+        if p.over:
+            assert [k.time for k in p.poses] == pytest.approx([0.0, 1.5, 3.0, 4.0, 4.5, 5.1667,
+                                                               5.8333, 6.5, 7.0], abs=1e-3)
+            _same_poses(way[6:], p.poses[7:])
+            for k, under in zip(p.poses[5:7], (way[4], way[6]), strict=True):
+                assert not k.touching and not k.joined
+                np.testing.assert_allclose(k.X_WO.translation(), [
+                    *under.X_WO.translation()[:2], top + p.over], atol=1e-12)
+                np.testing.assert_allclose(k.X_WO.rotation().matrix(),
+                                           under.X_WO.rotation().matrix(), atol=1e-12)
+        else:
+            assert [k.time for k in p.poses] == [0.0, 1.5, 3.0, 4.0, 4.5, 6.5, 7.0]
+            _same_poses(way[6:], [KeyPose(k.time, k.X_WO, k.touching) for k in p.poses[5:]])
+            assert [k.joined for k in p.poses] == [False] * 5 + [True, False]
+    assert not any(k.joined for p in out if p.over or not p.free for k in p.poses)
+    assert freed(demo) is None and freed(demo, OVER[0]) is None  # its one pose after the
+    # water is the way out
     assert freed([KeyPose(k.time, k.X_WO, () if "water" in k.touching else k.touching)
                   for k in way]) is None

@@ -20,14 +20,17 @@ can be out of the arm's reach, or the grasp on a bowl's rim can face away from t
   same spot (a hand holding a bowl's rim 17 cm under the outlet, where the human's did,
   meets the spout); on the way in and out the drop ramps in near the stream only, so the
   dish is not lowered into the counter it crosses;
-- last, and only where none of the above can be carried, the way from the water to where
-  the object is set down left to the planner: of the poses after the rinse that touch
-  nothing, the first (the demonstration's way out of the stream) is kept and the rest are
-  dropped, up to the descent onto the support (those within DESCENT_RADIUS of where it is
-  set down); the motion planner joins the two with the object in the hand. The
-  contacts stay as shown; the demonstration's way between them does not (the fork's shake
-  and its way to the rack under the spout's tip: a pinch from above meets the counter in
-  the one and the spout in the other, at every grasp).
+- last, and only where none of the above can be carried, another way from the water to
+  where the object is set down: of the poses after the rinse that touch nothing, the first
+  (the demonstration's way out of the stream) is kept and the rest are dropped, up to the
+  descent onto the support (those within DESCENT_RADIUS of where it is set down). Between
+  the two the object is lifted OVER m above the higher of them, carried across and let
+  down again, as it was held there (`freed`); or, last of all, the motion planner joins
+  them with the object in the hand. The contacts stay as shown; the demonstration's way
+  between them does not (the fork's shake and its way to the rack under the spout's tip:
+  a pinch from above meets the counter in the one and the spout in the other, at every
+  grasp; RRT-Connect's way swung the fork up over the faucet, tines down, and on two seeds
+  of three it slipped in the pinch).
 
 The first proposal is always the demonstration itself; the rest follow in order of how
 little they change it (a grip elsewhere on a symmetric rim counts as almost no change).
@@ -60,6 +63,7 @@ TURN_WEIGHT = 0.05  # of a turn about the symmetry axis in `Proposal.change`, pe
 DROP_NEAR, DROP_FAR = 0.12, 0.22
 DESCENT_RADIUS = 0.10  # m: the poses this near (horizontally) where the object is set down
 FREE_WEIGHT = 4.0  # in `Proposal.change`: more than any other change
+OVER = (0.2, 0.3)  # m the object is lifted over the kitchen on the way it is `freed`
 
 
 @dataclass(frozen=True)
@@ -84,7 +88,8 @@ class Proposal:
     tilt: tuple = (0.0, 0.0)  # rad about the object's x and y axes, in the air
     scale: float = 1.0  # of the turn where it touches nothing, from where a contact left it
     drop: float = 0.0  # m lower while the object is in the water
-    free: bool = False  # the way from the water to the support is the planner's (`freed`)
+    free: bool = False  # another way from the water to the support (`freed`)
+    over: float = 0.0  # m lifted over the kitchen on that way; 0: the motion planner's way
 
     @property
     def change(self) -> float:
@@ -93,7 +98,7 @@ class Proposal:
         weighs little: every grip round the rim comes before a tilt."""
         return (TURN_WEIGHT * abs(np.arctan2(np.sin(self.turn), np.cos(self.turn)))
                 + sum(map(abs, self.tilt)) + 2.0 * (1.0 - self.scale) + 3.0 * self.drop
-                + FREE_WEIGHT * self.free)
+                + self.free * (FREE_WEIGHT + (self.over or 1.0)))
 
     @property
     def moves_stream(self) -> bool:
@@ -105,9 +110,9 @@ class Proposal:
     @property
     def variant(self) -> tuple:
         """What the proposal changes besides the grip round the symmetry axis (which a
-        chosen grasp already holds): its tilt, the share of the turn, the drop and whether
-        the way from the water is the planner's."""
-        return (tuple(np.round(self.tilt, 9)), self.scale, self.drop, self.free)
+        chosen grasp already holds): its tilt, the share of the turn, the drop and the way
+        from the water (`freed`: lifted `over` the kitchen, or the planner's)."""
+        return (tuple(np.round(self.tilt, 9)), self.scale, self.drop, self.free, self.over)
 
     def grip(self) -> RigidTransform:
         """X_OO': the frame the grasp is given in, turned about the symmetry axis."""
@@ -194,18 +199,21 @@ def propose(poses: list[KeyPose], symmetry: str, centre_O=(0.0, 0.0, 0.03),
             new.append(KeyPose(k.time, X, k.touching))
         else:
             out += [Proposal(tuple(new), float(turn), angles, factor, drop) for turn in turns]
-    if (way := freed(poses)) is not None:
-        out += [Proposal(tuple(way), float(turn), free=True) for turn in turns]
+    for over in (*OVER, 0.0):
+        if (way := freed(poses, over)) is not None:
+            out += [Proposal(tuple(way), float(turn), free=True, over=over) for turn in turns]
     return sorted(out, key=lambda p: (p.free, p.moves_stream, p.change))
 
 
-def freed(poses: list[KeyPose]) -> list[KeyPose] | None:
+def freed(poses: list[KeyPose], over: float = 0.0) -> list[KeyPose] | None:
     """The poses with those after the last in the water that touch nothing dropped, but
     for the first (out of the stream as the demonstration left it: the planner's way, from
     there, keeps out of it), up to the descent onto the support the object is set down on
-    next (the poses within DESCENT_RADIUS of it, horizontally); the first of the descent is
-    `joined` (the motion planner's way). None where there is no water, no support after
-    it, or nothing in between to drop."""
+    next (the poses within DESCENT_RADIUS of it, horizontally). With `over`, two poses take
+    their place: the way out and the descent's first pose raised `over` m above the higher
+    of the two, at a third and two thirds of the time between them; without, the first of
+    the descent is `joined` (the motion planner's way). None where there is no water, no
+    support after it, or nothing in between to drop."""
     wet = [i for i, k in enumerate(poses) if "water" in k.touching]
     if not wet:
         return None
@@ -221,8 +229,14 @@ def freed(poses: list[KeyPose]) -> list[KeyPose] | None:
         first -= 1
     if first <= last + 2:
         return None
-    k = poses[first]
-    return [*poses[:last + 2], KeyPose(k.time, k.X_WO, k.touching, joined=True),
+    a, b = poses[last + 1], poses[first]
+    if over:
+        z = max(a.X_WO.translation()[2], b.X_WO.translation()[2]) + over
+        across = [KeyPose(a.time + (b.time - a.time) * f, RigidTransform(
+            k.X_WO.rotation(), [*k.X_WO.translation()[:2], z])) for f, k in ((1 / 3, a),
+                                                                              (2 / 3, b))]
+        return [*poses[:last + 2], *across, *poses[first:]]
+    return [*poses[:last + 2], KeyPose(b.time, b.X_WO, b.touching, joined=True),
             *poses[first + 1:]]
 
 
