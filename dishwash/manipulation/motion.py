@@ -300,14 +300,14 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
                     reasons.append("carrying: with the object in the hand, the carry "
                                    "collides")
                     continue
-                if not _kept_out(_stream_model(request, in_hand, grasp.width, models),
-                                 q_in, air_in, wet_in, over_jumps=False, joined=joined_in):
+                stream = _stream_model(request, in_hand, grasp.width, models)
+                if not _kept_out(stream, q_in, air_in, wet_in, over_jumps=False,
+                                 joined=joined_in):
                     reasons.append("carrying: rinsed, the object passes under the stream "
                                    "again")
                     continue
                 # the way the planner is left must exist, with the object in the hand,
                 # planned as the follow's join will plan it
-                stream = _stream_model(request, in_hand, grasp.width, models)
                 out = _out_of_stream(stream, q_in, air_in, wet_in)
                 if any(rrt_connect(_join_model(held, stream, out, k), q_in[k - 1], q_in[k],
                                    rng=rng) is None
@@ -517,8 +517,8 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
                 else:
                     clear.append((_branch_changes(plan.q), proposal, plan))
                     if clear[-1][0] == 0 or proposal.free:
-                        # nothing to join: no other can do better; or the reach checked the
-                        # way left to the planner, after every other proposal failed there
+                        # nothing to join: no other can do better; or a freed one, tried
+                        # only where every other failed (in the reach, or here)
                         break
                     continue
             reasons.append(why)
