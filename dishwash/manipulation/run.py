@@ -13,8 +13,11 @@ monitor (the scorer) reads `world_state`.
 from __future__ import annotations
 
 import logging
+import signal
 import tempfile
+import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,6 +44,43 @@ logger = logging.getLogger(__name__)
 
 TIME_LIMIT = 300.0  # s of simulated time (a finished bowl trial took up to 248 at stop 15)
 CHECK_PERIOD = 0.5  # s between checks whether the executor is done
+
+
+class WallClockLimit(BaseException):
+    """The run's wall-clock limit has passed. A BaseException, so that the planners'
+    `except Exception` (a failed step) does not take it for their own failure."""
+
+
+@contextmanager
+def wall_clock(seconds: float | None):
+    """Raises WallClockLimit in the block once `seconds` of wall-clock time have passed,
+    even inside a simulator step (one plan can take minutes: the reach of wash's home run
+    at f139d2b, given 60 s, took 245): a SIGALRM timer, in the main thread only (signals
+    reach no other); elsewhere, or with None, the block runs unbounded. A timer set before
+    (pytest-timeout's) is put back as it was, less the time passed; if it rings first, it
+    is left to ring."""
+    if seconds is None or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def expired(signum, frame):
+        raise WallClockLimit
+
+    start = time.perf_counter()
+    handler = signal.signal(signal.SIGALRM, expired)
+    delay, interval = signal.setitimer(signal.ITIMER_REAL, max(seconds, 1e-3))
+    if 0.0 < delay <= seconds:  # a timer of someone else's (pytest-timeout) rings first
+        signal.signal(signal.SIGALRM, handler)
+        signal.setitimer(signal.ITIMER_REAL, delay, interval)
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGALRM, handler)
+        left = delay - (time.perf_counter() - start)
+        signal.setitimer(signal.ITIMER_REAL, max(left, 1e-3) if delay > 0.0 else 0.0,
+                         interval)
 
 
 @dataclass
@@ -204,18 +244,23 @@ def run(*, policy, scenario: Scenario, segmenter: str = "color", prompts: dict |
         status = executor.GetOutputPort("status").Eval(ex_context)
         t = 0.0
         timed_out = False
-        while t < time_limit:
-            if wall_limit is not None and time.perf_counter() - t0 > wall_limit:
-                timed_out = True
-                break
-            t = min(t + CHECK_PERIOD, time_limit)
-            simulator.AdvanceTo(t)
-            status = executor.GetOutputPort("status").Eval(ex_context)
-            if progress:
-                progress(t, status)
-            if status.phase in ("done", "failed"):
-                simulator.AdvanceTo(t + 2.0)  # let things come to rest for the checks
-                break
+        remaining = None if wall_limit is None else wall_limit - (time.perf_counter() - t0)
+        try:
+            with wall_clock(remaining):
+                while t < time_limit:
+                    if wall_limit is not None and time.perf_counter() - t0 > wall_limit:
+                        raise WallClockLimit
+                    t = min(t + CHECK_PERIOD, time_limit)
+                    simulator.AdvanceTo(t)
+                    status = executor.GetOutputPort("status").Eval(ex_context)
+                    if progress:
+                        progress(t, status)
+                    if status.phase in ("done", "failed"):
+                        break
+        except WallClockLimit:  # perhaps inside a step, planning
+            timed_out = True
+        if not timed_out and status.phase in ("done", "failed"):
+            simulator.AdvanceTo(t + 2.0)  # let things come to rest for the checks
         seconds["simulation"] = time.perf_counter() - t_sim
         if meshcat is not None:
             meshcat.StopRecording()
