@@ -25,12 +25,15 @@ from dishwash.manipulation.grasps import grasps_at
 from dishwash.manipulation.messages import MeshBody, TimedTrajectory
 from dishwash.manipulation.motion import (
     AIR_TILT,
+    JOIN_SPEED,
+    JOIN_TURN,
     MAX_JUMP,
     IkPlan,
     _carried_free,
     _dense,
     _fill_in,
     _follow_ik,
+    _join_jumps,
     _Models,
     _reachable,
     _swing,
@@ -902,3 +905,38 @@ def test_the_support_is_the_top_of_the_parts_under_the_dish(tmp_path):
     assert support_top(parts, fork) == pytest.approx(0.904)
     assert support_top((), fork) is None
     assert support_top(parts[3:4], fork) is None
+
+
+def test_a_join_with_the_object_in_the_hand_is_paced(box_scene):
+    """The demonstration's 0.1 s between two configurations a jump apart (the first joint
+    swung by 1.2 rad) would have RRT-Connect's join swing the held cube across at the arm's
+    full speed (bowl seed 5: it fell from the hand): the join is paced at JOIN_SPEED and
+    JOIN_TURN at most, and the demonstration's times after it come that much later. A
+    demonstration slow enough is kept."""
+    root, cube, X_WO = box_scene
+    models = _Models(RigidTransform())
+    free = models.get((), (), 0.0)
+    a, b = Q_READY + np.eye(7)[0] * 0.6, Q_READY - np.eye(7)[0] * 0.6
+    c = b + np.eye(7)[1] * 0.05
+    held = MeshBody("cube", (str(root / "cube.obj"),), RigidTransform([0.0, 0.0, 0.08]), "hand")
+    request = PlanRequest(step=2, kind="follow", q_start=a, label="carry", bodies=(held,))
+    grasp = grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[0]
+    for times, slow in (((0.0, 0.1, 0.2), False), ((0.0, 100.0, 100.1), True)):
+        plan = IkPlan(2, np.array([a, b, c]), grasp, air=(True,) * 3, times=times)
+        joined = _join_jumps(request, plan, models, np.random.default_rng(0))
+        q, t = np.asarray(joined.q), np.asarray(joined.times)
+        assert len(t) == len(q) and np.all(np.diff(t) >= 0)
+        k_b = len(q) - 2
+        assert np.allclose(q[k_b], b) and np.allclose(q[-1], c)
+        if slow:
+            assert t[k_b] == pytest.approx(100.0) and t[-1] == pytest.approx(100.1)
+            continue
+        X = [free.X_WG(qi) for qi in q[:k_b + 1]]
+        moved = np.linalg.norm(X[-1].translation() - X[0].translation())
+        turned = X[0].rotation().InvertAndCompose(X[-1].rotation()).ToAngleAxis().angle()
+        assert moved > 0.3  # the tcp swings across
+        assert t[k_b] - t[0] >= max(moved / JOIN_SPEED, turned / JOIN_TURN) - 1e-9
+        for i in range(k_b):  # no segment faster than the join's speed
+            step = np.linalg.norm(X[i + 1].translation() - X[i].translation())
+            assert step / (t[i + 1] - t[i]) <= JOIN_SPEED * 1.0001
+        assert t[-1] - t[k_b] == pytest.approx(0.1)  # after it, the demonstration's pace

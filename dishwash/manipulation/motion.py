@@ -67,6 +67,12 @@ WET_TURN = np.radians(15.0)
 # bowl's and the cup's p95 8.6 and 8.4), and passing under the spout a few degrees clear the
 # hand of it (`_follow_ik`)
 AIR_TILT = 0.15
+# m/s and rad/s: the most the hand moves and turns on an RRT-Connect join with the object in
+# it (`_join_jumps`). The demonstration's times, spread over a join's added configurations,
+# gave it none: bowl seed 5 (stops 23 and 25) carried its bowl up over the faucet and 0.6 m
+# toward the rack within 0.5 s, and it fell from the hand into the sink.
+JOIN_SPEED = 0.15
+JOIN_TURN = 0.6
 
 
 @dataclass(frozen=True, eq=False)
@@ -735,7 +741,9 @@ def _backs_out(model, q_a, q_b, step: float = 0.01) -> bool:
 def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
     """The follow's configurations with every jump over MAX_JUMP, and every step to a
     `joined` configuration (the planner's way from the water, `freed`), replaced by an
-    RRT-Connect path planned with the object in the hand (in the air, where these are)."""
+    RRT-Connect path planned with the object in the hand (in the air, where these are),
+    paced no faster than JOIN_SPEED and JOIN_TURN (`_join_times`): the times after a join
+    are later by what it adds."""
     held = models.get(request.bodies, request.touching, plan.grasp.width)
     # once the rinsed object is out of the stream, the joins keep it out
     stream = _stream_model(request, request.bodies, plan.grasp.width, models)
@@ -745,27 +753,50 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
     q, air, q_wet = [np.asarray(plan.q[0])], [plan.air[0] if plan.air else True], [wet[0]]
     q_times = [times[0]]
     joined = []
+    late = 0.0  # s the joins so far have added to the demonstration's time
     for k in range(1, len(plan.q)):
         a, b = np.asarray(plan.q[k - 1]), np.asarray(plan.q[k])
         if _jumps(a, b) or (plan.joined and plan.joined[k]):
-            link = rrt_connect(_join_model(held, stream, out, k), a, b, rng=rng)
+            model = _join_model(held, stream, out, k)
+            link = rrt_connect(model, a, b, rng=rng)
             if link is None:
                 return None
-            added_wet, added_times = _between(wet, times, k, len(link) - 2)
+            added_wet, _ = _between(wet, times, k, len(link) - 2)
+            paced = _join_times(model, link, times[k - 1] + late, times[k] + late)
+            late += paced[-1] - (times[k] + late)
             q += list(link[1:-1])
             air += [True] * (len(link) - 2)
             q_wet += added_wet
-            q_times += added_times
+            q_times += list(paced[1:-1])
             joined.append(f"{k} ({len(link) - 2} added)")
         q.append(b)
         air.append(plan.air[k] if k < len(plan.air) else True)
         q_wet.append(wet[k])
-        q_times.append(times[k])
+        q_times.append(times[k] + late)
     if joined:  # a join leaves the demonstrated path: where, when a run is traced
         logger.info("follow: RRT-Connect joins the branch changes before configurations %s "
                     "of %d", ", ".join(joined), len(plan.q))
     return replace(plan, q=np.asarray(q), air=tuple(air), wet=tuple(q_wet),
                    times=tuple(q_times) if plan.times else (), joined=())
+
+
+def _join_times(model, link, t_a: float, t_b: float, step: float = 0.05) -> np.ndarray:
+    """Times at the configurations of `link` (a join, from t_a): the demonstration's t_b -
+    t_a, or longer where the hand would move faster than JOIN_SPEED or turn faster than
+    JOIN_TURN (its tcp measured along the joint segments, `step` rad apart), shared out by
+    how far each segment takes it."""
+    need = []
+    for q_a, q_b in zip(link[:-1], link[1:], strict=True):
+        X = [model.X_WG(q) for q in densify(np.array([q_a, q_b]), step)]
+        moved = turned = 0.0
+        for X_a, X_b in zip(X[:-1], X[1:], strict=True):
+            moved += np.linalg.norm(X_b.translation() - X_a.translation())
+            turned += X_a.rotation().InvertAndCompose(X_b.rotation()).ToAngleAxis().angle()
+        need.append(max(moved / JOIN_SPEED, turned / JOIN_TURN))
+    need = np.asarray(need)
+    total = max(float(need.sum()), t_b - t_a)
+    share = need / need.sum() if need.sum() > 0 else np.full(len(need), 1.0 / len(need))
+    return t_a + total * np.concatenate([[0.0], np.cumsum(share)])
 
 
 def _join_model(held, stream, out: int | None, k: int):
