@@ -598,10 +598,12 @@ def test_once_rinsed_a_carry_back_under_the_stream_is_refused(box_scene, tmp_pat
             assert plan.failure is None and any(plan.wet) and not plan.wet[-1]
             path = plan_path(follow, plan, models, np.random.default_rng(2))
             assert path.failure is None
-            # paced by the key poses' times, from the first to the last
+            # paced by the key poses' times, from the first to the last; this carry's
+            # branch change is joined, which makes the times after it later by what the
+            # join adds (`_join_times`, tested below)
             assert path.pace is not None and len(path.pace) == len(path.waypoints)
-            assert path.pace[0] == 0.0 and path.pace[-1] == 2.0
-            assert np.all(np.diff(path.pace) >= 0) and 1.0 in path.pace
+            assert path.pace[0] == 0.0 and path.pace[-1] > 2.0
+            assert np.all(np.diff(path.pace) >= 0)
         else:
             assert plan.failure is not None
             assert "passes under the stream again" in plan.failure
