@@ -30,7 +30,7 @@ from pydrake.systems.framework import LeafSystem
 from dishwash.learning.waypoints import interpolate
 from dishwash.manipulation.grasps import SUPPORT_PRESS, Grasp
 from dishwash.manipulation.messages import MeshBody, StepMemo, step_key
-from dishwash.manipulation.planning import rrt_connect, solve_ik_path
+from dishwash.manipulation.planning import pose_error, rrt_connect, solve_ik_path
 from dishwash.manipulation.planning_model import build_planning_model, densify
 from dishwash.manipulation.retiming import JointPath
 
@@ -763,7 +763,7 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
                 return None
             added_wet, _ = _between(wet, times, k, len(link) - 2)
             paced = _join_times(model, link, times[k - 1] + late, times[k] + late)
-            late += paced[-1] - (times[k] + late)
+            late = paced[-1] - times[k]
             q += list(link[1:-1])
             air += [True] * (len(link) - 2)
             q_wet += added_wet
@@ -788,14 +788,13 @@ def _join_times(model, link, t_a: float, t_b: float, step: float = 0.05) -> np.n
     need = []
     for q_a, q_b in zip(link[:-1], link[1:], strict=True):
         X = [model.X_WG(q) for q in densify(np.array([q_a, q_b]), step)]
-        moved = turned = 0.0
-        for X_a, X_b in zip(X[:-1], X[1:], strict=True):
-            moved += np.linalg.norm(X_b.translation() - X_a.translation())
-            turned += X_a.rotation().InvertAndCompose(X_b.rotation()).ToAngleAxis().angle()
+        steps = [pose_error(X_b, X_a) for X_a, X_b in zip(X[:-1], X[1:], strict=True)]
+        moved, turned = np.sum(steps, axis=0)
         need.append(max(moved / JOIN_SPEED, turned / JOIN_TURN))
     need = np.asarray(need)
-    total = max(float(need.sum()), t_b - t_a)
-    share = need / need.sum() if need.sum() > 0 else np.full(len(need), 1.0 / len(need))
+    needed = float(need.sum())
+    total = max(needed, t_b - t_a)
+    share = need / needed if needed > 0 else np.full(len(need), 1.0 / len(need))
     return t_a + total * np.concatenate([[0.0], np.cumsum(share)])
 
 

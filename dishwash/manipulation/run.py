@@ -55,7 +55,7 @@ class WallClockLimit(BaseException):
 def wall_clock(seconds: float | None):
     """Raises WallClockLimit in the block once `seconds` of wall-clock time have passed,
     even inside a simulator step (one plan can take minutes: the reach of wash's home run
-    at f139d2b, given 60 s, took 245): a SIGALRM timer, in the main thread only (signals
+    at ab53730, given 60 s, took 245): a SIGALRM timer, in the main thread only (signals
     reach no other); elsewhere, or with None, the block runs unbounded. A timer set before
     (pytest-timeout's) is put back as it was, less the time passed; if it rings first, it
     is left to ring."""
