@@ -7,13 +7,21 @@ import numpy as np
 import open3d as o3d
 import pytest
 from pydrake.geometry import Box, MakeRenderEngineVtk, RenderEngineVtkParams
-from pydrake.math import RigidTransform
+from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import CameraConfig, RgbdSensor
 
 from dishwash.recording.format import CameraInfo
-from dishwash.vision.fusion import Cloud, PointCloudFusion, Workspace, deproject, fuse, tsdf_fuse
+from dishwash.vision.fusion import (
+    Cloud,
+    PointCloudFusion,
+    Workspace,
+    deproject,
+    fuse,
+    pixels_W,
+    tsdf_fuse,
+)
 from dishwash.world.cameras import intrinsic_matrix, look_at
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "open3d-rgbd"
@@ -92,6 +100,30 @@ def test_deproject_known_pixel():
     np.testing.assert_allclose(cloud.points, [[1 + 0.4, 2.0, 5.0]])
     mask = np.zeros_like(depth, bool)
     assert len(deproject(depth, K, X, mask=mask)) == 0
+
+
+def test_only_the_kept_pixels_are_deprojected_to_the_same_points():
+    """`pixels_W` with `keep` gives, bit for bit, every pixel's points with `[keep]` after
+    (deproject and the execution's environment views work on the kept pixels alone); a
+    NaN or infinite depth outside `keep` touches nothing."""
+    rng = np.random.default_rng(3)
+    K = np.array([[231.7, 0, 161.2], [0, 230.9, 119.6], [0, 0, 1]])
+    X = np.eye(4)
+    X[:3, :3] = RigidTransform(RollPitchYaw(2.1, -0.3, 0.7), [0, 0, 0]).rotation().matrix()
+    X[:3, 3] = [0.41, -1.2, 1.63]
+    depth = rng.uniform(0.3, 3.0, (240, 320)).astype(np.float32)
+    keep = rng.random(depth.shape) < 0.1
+    everything = pixels_W(depth, K, X)
+    depth[~keep & (rng.random(depth.shape) < 0.5)] = np.nan
+    depth[~keep & (rng.random(depth.shape) < 0.1)] = np.inf
+    kept = pixels_W(depth, K, X, keep)
+    assert kept.shape == (keep.sum(), 3)
+    assert kept.tobytes() == everything[keep.ravel()].tobytes()
+    cloud = deproject(depth, K, X, mask=keep, stride=2)
+    half = keep[::2, ::2] & np.isfinite(depth[::2, ::2])
+    K2 = np.diag([0.5, 0.5, 1.0]) @ K
+    assert cloud.points.tobytes() == pixels_W(np.where(half, depth[::2, ::2], 0), K2, X)[
+        half.ravel()].tobytes()
 
 
 def test_crop_and_voxel():

@@ -200,14 +200,14 @@ def _environment_views(views: dict, cameras: list[CameraInfo], masks: dict, obje
             if name not in IN_ENVIRONMENT:
                 segmented |= np.asarray(mask, bool).astype(np.uint8)
         depth[cv2.dilate(segmented, grow).astype(bool)] = 0.0
-        valid = (depth > 0).ravel()
-        p = pixels_W(depth, cam.K, cam.X_WC)[valid]
+        valid = depth > 0
+        p = pixels_W(depth, cam.K, cam.X_WC, valid)
         drop = robot_near(p)
         for tree, clearance in trees:
             d, _ = tree.query(p, k=1, distance_upper_bound=clearance)
             drop |= d <= clearance
         flat = depth.ravel().copy()
-        flat[np.flatnonzero(valid)[drop]] = 0.0
+        flat[np.flatnonzero(valid.ravel())[drop]] = 0.0
         out.append((flat.reshape(depth.shape), cam.K, cam.X_WC, rgb))
     return tuple(out)
 

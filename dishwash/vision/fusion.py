@@ -57,12 +57,19 @@ class Workspace:
         return np.all((points >= self.lower) & (points <= self.upper), axis=1)
 
 
-def pixels_W(depth_m: np.ndarray, K: np.ndarray, X_WC: np.ndarray) -> np.ndarray:
-    """Every pixel's point in the world, row-major (H*W x 3): p_W = X_WC (z K^-1 [u, v, 1])."""
-    v, u = np.mgrid[0:depth_m.shape[0], 0:depth_m.shape[1]]
-    z = depth_m.astype(np.float64).ravel()
-    p_C = np.column_stack([(u.ravel() - K[0, 2]) * z / K[0, 0],
-                           (v.ravel() - K[1, 2]) * z / K[1, 1], z])
+def pixels_W(depth_m: np.ndarray, K: np.ndarray, X_WC: np.ndarray,
+             keep: np.ndarray | None = None) -> np.ndarray:
+    """The world points p_W = X_WC (z K^-1 [u, v, 1]) of every pixel, row-major (H*W x 3),
+    or of the pixels in `keep` only (an H x W boolean image; row-major too): the same
+    points as every pixel's with `[keep.ravel()]` after, without the work on the others."""
+    if keep is None:
+        v, u = np.mgrid[0:depth_m.shape[0], 0:depth_m.shape[1]]
+        u, v = u.ravel(), v.ravel()
+        z = depth_m.astype(np.float64).ravel()
+    else:
+        v, u = np.nonzero(keep)
+        z = depth_m[v, u].astype(np.float64)
+    p_C = np.column_stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z])
     X_WC = np.asarray(X_WC, float)
     return p_C @ X_WC[:3, :3].T + X_WC[:3, 3]
 
@@ -77,7 +84,7 @@ def deproject(depth_m: np.ndarray, K: np.ndarray, X_WC: np.ndarray, rgb: np.ndar
         keep &= mask[::stride, ::stride]
     # every stride-th pixel: the intrinsics of the subsampled image
     K_d = np.diag([1.0 / stride, 1.0 / stride, 1.0]) @ np.asarray(K, float)
-    p_W = pixels_W(np.where(keep, d, 0.0), K_d, X_WC)[keep.ravel()]
+    p_W = pixels_W(d, K_d, X_WC, keep)
     if rgb is None:
         colors = np.full((len(p_W), 3), 0.5)
     else:
