@@ -108,9 +108,7 @@ def test_only_the_kept_pixels_are_deprojected_to_the_same_points():
     NaN or infinite depth outside `keep` touches nothing."""
     rng = np.random.default_rng(3)
     K = np.array([[231.7, 0, 161.2], [0, 230.9, 119.6], [0, 0, 1]])
-    X = np.eye(4)
-    X[:3, :3] = RigidTransform(RollPitchYaw(2.1, -0.3, 0.7), [0, 0, 0]).rotation().matrix()
-    X[:3, 3] = [0.41, -1.2, 1.63]
+    X = RigidTransform(RollPitchYaw(2.1, -0.3, 0.7), [0.41, -1.2, 1.63]).GetAsMatrix4()
     depth = rng.uniform(0.3, 3.0, (240, 320)).astype(np.float32)
     keep = rng.random(depth.shape) < 0.1
     everything = pixels_W(depth, K, X)

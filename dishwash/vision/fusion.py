@@ -62,13 +62,8 @@ def pixels_W(depth_m: np.ndarray, K: np.ndarray, X_WC: np.ndarray,
     """The world points p_W = X_WC (z K^-1 [u, v, 1]) of every pixel, row-major (H*W x 3),
     or of the pixels in `keep` only (an H x W boolean image; row-major too): the same
     points as every pixel's with `[keep.ravel()]` after, without the work on the others."""
-    if keep is None:
-        v, u = np.mgrid[0:depth_m.shape[0], 0:depth_m.shape[1]]
-        u, v = u.ravel(), v.ravel()
-        z = depth_m.astype(np.float64).ravel()
-    else:
-        v, u = np.nonzero(keep)
-        z = depth_m[v, u].astype(np.float64)
+    v, u = np.nonzero(np.ones(depth_m.shape, bool) if keep is None else keep)
+    z = depth_m[v, u].astype(np.float64)
     p_C = np.column_stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z])
     X_WC = np.asarray(X_WC, float)
     return p_C @ X_WC[:3, :3].T + X_WC[:3, 3]
