@@ -7,6 +7,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
+from dishwash.world.fr3 import FINGER_JOINTS
 from dishwash.world.station import make_sim_station
 from dishwash.world.tasks import TaskMonitor, held_by_both_fingers, task_for
 
@@ -43,18 +44,20 @@ def grasp_run():
     simulator = Simulator(diagram, context)
     station_context = station.GetMyContextFromRoot(context)
     plant_context = plant.GetMyContextFromRoot(context)
-    log = []
+    fingers = [plant.GetJointByName(name) for name in FINGER_JOINTS]
+    log, finger_log = [], []
     for t in np.arange(0.0, 12.0001, 0.25):
         simulator.AdvanceTo(t)
         state = station.GetOutputPort("world_state").Eval(station_context)
         X_WT = plant.GetFrameByName("tcp").CalcPoseInWorld(plant_context)
         log.append((t, state, X_WT.inverse().multiply(state.X_WO["bowl"])))
+        finger_log.append([j.get_translation(plant_context) for j in fingers])
     success = monitor.GetOutputPort("success").Eval(monitor.GetMyContextFromRoot(context))
-    return X_WB, log, success
+    return X_WB, log, success, np.array(finger_log)
 
 
 def test_bowl_is_lifted_and_held_for_3_s(grasp_run):
-    X_WB, log, success = grasp_run
+    X_WB, log, success, _ = grasp_run
     rest_z = X_WB.translation()[2]
     hold = [(t, s, X_TO) for t, s, X_TO in log if t >= 9.0]
     assert len(hold) >= 12  # 3 s of holding
@@ -76,8 +79,17 @@ def test_bowl_is_lifted_and_held_for_3_s(grasp_run):
 
 
 def test_bowl_rested_until_grasped(grasp_run):
-    X_WB, log, _ = grasp_run
+    X_WB, log, _, _ = grasp_run
     for t, state, _ in log:
         if t <= 6.0:
             np.testing.assert_allclose(state.X_WO["bowl"].translation(), X_WB.translation(),
                                        atol=0.003)
+
+
+def test_the_fingers_move_together(grasp_run):
+    """The Franka Hand's fingers are geared to one motor: closed on the rim (the bowl's
+    weight to one side of it) and lifting, they stay symmetric about the tcp (free of each
+    other, they slid 2.3 mm apart with the rim between them)."""
+    *_, fingers = grasp_run
+    assert fingers[:, 0].min() < 0.01  # closed on the 4 mm wall
+    np.testing.assert_allclose(fingers[:, 0], fingers[:, 1], atol=1e-4)

@@ -73,6 +73,12 @@ class SimStation(WorldFacts, Diagram):
     def _add_robot(self, plant, scene_graph, kitchen: KitchenSpec) -> None:
         self._fr3, self._hand = add_fr3_and_hand(plant, kitchen.X_WRobotBase)
         set_fr3_pd_gains(plant, self._fr3)
+        # The Franka Hand's one motor drives both fingers through a rack: they move together,
+        # symmetric about the tcp. Free of each other (each force-limited at the same force),
+        # the pair and what it held slid sideways together; letting go, one finger then
+        # stayed on the dish and dragged it (cup seeds 3 and 7, stop 26).
+        left, right = (plant.GetJointByName(name, self._hand) for name in FINGER_JOINTS)
+        plant.AddCouplerConstraint(left, right, gear_ratio=1.0)
         # The robot's own links never push on each other in the simulation (its controller's
         # job, and the planner's); they still collide with everything else.
         robot_bodies = [plant.get_body(i) for inst in (self._fr3, self._hand)
