@@ -24,7 +24,9 @@ from dishwash.manipulation.grasps import (
     grasps_at,
     pre_grasp,
     push_contacts,
+    weight_lever,
 )
+from dishwash.world.dishes import DISHES, profile_mesh
 from dishwash.world.fr3 import HAND_MAX_OPENING
 
 WALL = 0.005  # m: the cup's wall
@@ -378,3 +380,25 @@ def test_a_dish_that_stands_tall_is_grasped_as_before_with_a_support():
     assert not any(g.support for g in supported)
     for a, b in zip(plain, supported, strict=True):
         np.testing.assert_array_equal(a.X_OG.GetAsMatrix4(), b.X_OG.GetAsMatrix4())
+
+
+def test_the_weight_lever_is_about_the_closing_line():
+    up = np.array([0.0, 0.0, 1.0])
+    below = np.array([0.0, 0.0, -0.03])  # hanging straight under the line: no lever
+    assert weight_lever(below, [1.0, 0.0, 0.0], up) == pytest.approx(0.0)
+    beside = np.array([-0.057, 0.0, -0.03])  # 5.7 cm to the side, square to the line
+    assert weight_lever(beside, [0.0, 1.0, 0.0], up) == pytest.approx(0.057)
+    assert weight_lever(beside, [1.0, 0.0, 0.0], up) == pytest.approx(0.0)  # along it
+
+
+def test_a_cup_is_not_pinched_across_its_handle():
+    """At the handle (where the demonstrator held the cup), the best pinches close along
+    the cup's radius, over its centre of mass, not across the handle's bar 6 cm beside it
+    (about which the cup swings down in the hand)."""
+    mesh = profile_mesh(DISHES["yellow_cup"])
+    grasps = grasps_at(mesh, [0.056, 0.0, 0.06], RigidTransform())
+    up = np.array([0.0, 0.0, 1.0])
+    levers = [weight_lever(mesh.centroid - g.X_OG.translation(), g.X_OG.rotation().col(1), up)
+              for g in grasps]
+    assert max(levers[:4]) < 0.01
+    assert max(levers) > 0.04  # the pinches across the handle are still offered, after

@@ -7,7 +7,8 @@ the surface normals facing the fingers (antipodal), and an approach direction sq
 along which the open fingers slide in without touching the mesh. The tcp frame of the Franka
 Hand has y along the closing axis and z along the approach (the pads' centres are at the tcp).
 Candidates are ranked by how far the approach points down in the world, how square the
-surface is to the fingers, and how near the grasp is to the demonstrated location.
+surface is to the fingers, how near the grasp is to the demonstrated location, and how little
+the object's weight turns it about the line between the fingers.
 """
 
 from __future__ import annotations
@@ -52,6 +53,11 @@ SUPPORT_PRESS = 0.009
 SUPPORT_APPROACH = np.cos(np.radians(25.0))  # such a pinch comes from within 25 deg of above
 PAD_REACH = 0.013  # m from the tcp along the approach to the pads' lowest spheres
 FLAT = 0.02  # m: a dish whose model stands less than this above its support is pinched so
+# per m of the lever the object's weight has about the line between the fingers, held as it
+# stands (a pinch's pads hold little torque about that line). Cup seed 3 (stop 27), pinched
+# across the handle's top bar, 5.7 cm beside the cup's centre: carried, the cup swung round
+# the bar until it hung under it (63 degrees), then 89, met the kitchen and fell in the sink.
+HANG = 10.0
 
 
 @dataclass(frozen=True)
@@ -226,6 +232,7 @@ def grasps_at(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, *, axes: i
     c, _ = query.closest(np.asarray(contact_O, float))
     down_O = X_WO.rotation().inverse().multiply([0.0, 0.0, -1.0])
     up = -down_O
+    centre_of_mass = mesh.centroid  # of the surface: a reconstruction need not be closed
     if support is not None and float(np.max(mesh.vertices @ up)) - support < FLAT:
         return flat_pinches(mesh, c, up, support, query)[:limit]
     pairs = query
@@ -250,6 +257,7 @@ def grasps_at(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, *, axes: i
         if any(np.linalg.norm(centre - s) < 1e-3 and abs(line @ a) > 0.98 for s, a in seen):
             continue
         seen.append((centre, line))
+        lever = weight_lever(centre_of_mass - centre, line, up)
         fingers = _finger_points(approach_opening(width))
         # The fingers bend to the tcp's +x: the hand turned half a turn about its approach
         # (the closing axis reversed) puts the wrist on the other side of the pads.
@@ -270,9 +278,15 @@ def grasps_at(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, *, axes: i
                 # stands on: its frame's origin is at its base
                 tip = float((centre + TIP * a) @ -down_O)
                 score = (float(a @ down_O) + 0.5 * alignment - 10.0 * np.linalg.norm(centre - c)
-                         - 20.0 * max(0.0, TIP_HEIGHT - tip))
+                         - 20.0 * max(0.0, TIP_HEIGHT - tip) - HANG * lever)
                 out.append(Grasp(X_OG, float(width), score))
     return diverse(sorted(out, key=lambda g: -g.score))[:limit]
+
+
+def weight_lever(r: np.ndarray, axis: np.ndarray, up: np.ndarray) -> float:
+    """The lever (m) the weight of an object whose centre of mass is at `r` from a point of
+    the closing line `axis` has about that line (`up` the world's up)."""
+    return abs(float(np.asarray(axis, float) @ np.cross(r, up)))
 
 
 def flat_pinches(mesh: trimesh.Trimesh, c: np.ndarray, up: np.ndarray, support: float,
