@@ -7,7 +7,8 @@ loop would, and clamped to each actuator's effort limit); gravity compensation i
 `InverseDynamics` on the robot's model of itself (arm + hand, not what it holds).
 
 Hand: each finger is driven toward half the commanded opening by a PD force, saturated at the
-commanded force limit (like the Franka Hand's grasp command).
+commanded force limit (like the Franka Hand's grasp command); the station's plant couples the
+two fingers, as the hand's one motor and rack do, so they move together.
 """
 
 from __future__ import annotations
