@@ -188,6 +188,14 @@ def box_scene(tmp_path_factory):
     return root, cube, X_WO
 
 
+def _cube_grasps(cube, X_WO: RigidTransform) -> list:
+    """The cube's pinches by the contact on its +x face that close across its y faces, 2 cm
+    beside its centre (ranked after those over the centre, `grasps.HANG`): the scenes below
+    were laid out round them."""
+    return [g for g in grasps_at(cube, [0.025, 0.0, 0.04], X_WO)
+            if abs(g.X_OG.rotation().col(1)[1]) > 0.9]
+
+
 def _lift_and_carry(X_WO: RigidTransform) -> tuple:
     """Key poses: on the table, lifted 15 cm, carried 25 cm sideways."""
     up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
@@ -206,7 +214,7 @@ def _box_body(folder, name: str, size, centre) -> MeshBody:
 def test_ik_reaches_a_grasp_and_reports_an_unreachable_one(box_scene):
     root, cube, X_WO = box_scene
     models = _Models(RigidTransform())
-    grasps = tuple(grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[:4])
+    grasps = tuple(_cube_grasps(cube, X_WO)[:4])
     assert grasps
     bodies = (MeshBody("table", (str(root / "table.obj"),)),
               MeshBody("cube", (str(root / "cube.obj"),), X_WO))
@@ -364,7 +372,7 @@ def test_a_reach_whose_carry_takes_the_held_object_through_the_kitchen_is_refuse
     block = _box_body(tmp_path, "block", [0.04, 0.04, 0.02],
                       X_WO.translation() + [0.0, 0.125, 0.15])
     models = _Models(RigidTransform())
-    grasps = tuple(grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[:2])
+    grasps = tuple(_cube_grasps(cube, X_WO)[:2])
     poses = _lift_and_carry(X_WO)
     cube_body = MeshBody("cube", (str(root / "cube.obj"),), X_WO)
     for obstacles, free in (((), True), ((block,), False)):
@@ -395,7 +403,7 @@ def test_the_held_object_is_not_checked_over_a_jump_rrt_will_join(box_scene, tmp
     held = MeshBody("cube", (str(root / "cube.obj"),), RigidTransform([0.0, 0.0, 0.08]), "hand")
     request = PlanRequest(step=2, kind="follow", q_start=a, label="carry", bodies=(
         MeshBody("block", (str(tmp_path / "block.obj"),)), held))
-    grasp = grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[0]
+    grasp = _cube_grasps(cube, X_WO)[0]
     plan = IkPlan(2, np.array([a, b]), grasp, air=(True, True))
     model = models.get(request.bodies, (), grasp.width)
     assert model.config_free(a) and model.config_free(b) and not model.config_free(Q_READY)
@@ -409,7 +417,7 @@ def test_a_grasp_is_taken_only_if_the_whole_carry_is_free(box_scene, tmp_path):
     root, cube, X_WO = box_scene
     wall = _box_body(tmp_path, "wall", [0.4, 0.02, 0.5], [0.45, 0.12, 0.5])
     models = _Models(RigidTransform())
-    grasps = tuple(grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[:4])
+    grasps = tuple(_cube_grasps(cube, X_WO)[:4])
     poses = _lift_and_carry(X_WO)
     table = MeshBody("table", (str(root / "table.obj"),))
     cube_body = MeshBody("cube", (str(root / "cube.obj"),), X_WO)
@@ -452,7 +460,7 @@ def test_where_no_carry_is_clear_another_way_from_the_water_to_the_support_is_ta
     block = _box_body(tmp_path, "block", [0.04, 0.04, 0.02],
                       X_WO.translation() + [0.0, 0.125, 0.15])
     models = _Models(RigidTransform())
-    grasps = tuple(grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[:2])
+    grasps = tuple(_cube_grasps(cube, X_WO)[:2])
     R, p = X_WO.rotation(), X_WO.translation()
     poses = (KeyPose(0.0, X_WO, ("environment",)),
              KeyPose(1.0, RigidTransform(R, p + [0.0, 0.0, 0.15]), ("water",)),
@@ -505,7 +513,7 @@ def test_a_follow_whose_own_solve_fails_takes_the_configurations_the_reach_check
 
     root, cube, X_WO = box_scene
     models = _Models(RigidTransform())
-    grasps = tuple(grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[:4])
+    grasps = tuple(_cube_grasps(cube, X_WO)[:4])
     poses = _lift_and_carry(X_WO)
     table = MeshBody("table", (str(root / "table.obj"),))
     request = PlanRequest(step=1, kind="reach", q_start=Q_READY, touching=("cube",),
@@ -541,7 +549,7 @@ def test_a_carry_that_takes_the_held_object_through_the_kitchen_is_refused(box_s
     block = _box_body(tmp_path, "block", [0.04, 0.04, 0.02],
                       X_WO.translation() + [0.0, 0.125, 0.15])
     models = _Models(RigidTransform())
-    grasp = grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[0]
+    grasp = _cube_grasps(cube, X_WO)[0]
     poses = _lift_and_carry(X_WO)[1:]
     up = poses[0].X_WO
     held = MeshBody("cube", (str(root / "cube.obj"),), grasp.X_OG.inverse(), "hand")
@@ -570,7 +578,7 @@ def test_once_rinsed_a_carry_back_under_the_stream_is_refused(box_scene, tmp_pat
     that (a rinsed bowl would fill again), it is refused for that, after every proposal."""
     root, cube, X_WO = box_scene
     models = _Models(RigidTransform())
-    grasp = grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[0]
+    grasp = _cube_grasps(cube, X_WO)[0]
     up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
     side = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.2, 0.15])
     held = MeshBody("cube", (str(root / "cube.obj"),), grasp.X_OG.inverse(), "hand")
@@ -614,7 +622,7 @@ def _held_up(box_scene) -> tuple:
     """The cube held 15 cm above its table, still there a second later: (models, grasp, the
     two key poses, their proposals (turns about z), the held cube's MeshBody)."""
     root, cube, X_WO = box_scene
-    grasp = grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[0]
+    grasp = _cube_grasps(cube, X_WO)[0]
     up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
     poses = (KeyPose(0.0, up), KeyPose(1.0, up))
     held = MeshBody("cube", (str(root / "cube.obj"),), grasp.X_OG.inverse(), "hand")
@@ -922,7 +930,7 @@ def test_a_join_with_the_object_in_the_hand_is_paced(box_scene):
     c = b + np.eye(7)[1] * 0.05
     held = MeshBody("cube", (str(root / "cube.obj"),), RigidTransform([0.0, 0.0, 0.08]), "hand")
     request = PlanRequest(step=2, kind="follow", q_start=a, label="carry", bodies=(held,))
-    grasp = grasps_at(cube, [0.025, 0.0, 0.04], X_WO)[0]
+    grasp = _cube_grasps(cube, X_WO)[0]
     for times, slow in (((0.0, 0.1, 0.2), False), ((0.0, 100.0, 100.1), True)):
         plan = IkPlan(2, np.array([a, b, c]), grasp, air=(True,) * 3, times=times)
         joined = _join_jumps(request, plan, models, np.random.default_rng(0))
