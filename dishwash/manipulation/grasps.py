@@ -54,7 +54,7 @@ SUPPORT_APPROACH = np.cos(np.radians(25.0))  # such a pinch comes from within 25
 PAD_REACH = 0.013  # m from the tcp along the approach to the pads' lowest spheres
 FLAT = 0.02  # m: a dish whose model stands less than this above its support is pinched so
 # per m of the lever the object's weight has about the line between the fingers, held as it
-# stands (a pinch's pads hold little torque about that line). Cup seed 3 (stop 27), pinched
+# stands (a pinch's pads hold little torque about that line). Cup seed 3 at 52688ae, pinched
 # across the handle's top bar, 5.7 cm beside the cup's centre: carried, the cup swung round
 # the bar until it hung under it (63 degrees), then 89, met the kitchen and fell in the sink.
 HANG = 10.0
@@ -232,9 +232,9 @@ def grasps_at(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, *, axes: i
     c, _ = query.closest(np.asarray(contact_O, float))
     down_O = X_WO.rotation().inverse().multiply([0.0, 0.0, -1.0])
     up = -down_O
-    centre_of_mass = mesh.centroid  # of the surface: a reconstruction need not be closed
     if support is not None and float(np.max(mesh.vertices @ up)) - support < FLAT:
         return flat_pinches(mesh, c, up, support, query)[:limit]
+    centre_of_mass = mesh.centroid  # of the surface: a reconstruction need not be closed
     pairs = query
     if not mesh.is_watertight:
         near = mesh.vertices[np.linalg.norm(mesh.vertices - c, axis=1) < LOCAL_HULL]

@@ -76,7 +76,7 @@ class SimStation(WorldFacts, Diagram):
         # The Franka Hand's one motor drives both fingers through a rack: they move together,
         # symmetric about the tcp. Free of each other (each force-limited at the same force),
         # the pair and what it held slid sideways together; letting go, one finger then
-        # stayed on the dish and dragged it (cup seeds 3 and 7, stop 26).
+        # stayed on the dish and dragged it (cup seed 7, traced at stop 27).
         left, right = (plant.GetJointByName(name, self._hand) for name in FINGER_JOINTS)
         plant.AddCouplerConstraint(left, right, gear_ratio=1.0)
         # The robot's own links never push on each other in the simulation (its controller's
