@@ -312,6 +312,36 @@ def test_a_load_the_arm_does_not_know_is_taken_out(sag, carrying, left):
         np.testing.assert_allclose(measured[-1], q0 - left, atol=2e-3)
 
 
+def test_the_load_offset_learns_nothing_while_the_held_object_rests_on_a_support():
+    """Carried, then set down at t = 1 s on a support that holds the arm 0.05 rad from its
+    command (as the rack held it while the trajectory pressed the cup into it, cup seed 3,
+    stop 27): the offset learnt in the air decays there, and the arm pushes no harder; with
+    no `supported` interval it winds up and takes the whole gap out."""
+    measured = {}
+    for supported in (((1.0, np.inf),), ()):
+        builder = DiagramBuilder()
+        command = builder.AddSystem(FrankaPdCommand(Q_READY))
+        arm = builder.AddSystem(_SaggingArm(np.full(7, 0.05)))
+        builder.Connect(command.GetOutputPort("fr3.position"), arm.GetInputPort("fr3.position"))
+        builder.Connect(arm.GetOutputPort("fr3.position_measured"),
+                        command.GetInputPort("fr3.position_measured"))
+        diagram = builder.Build()
+        context = diagram.CreateDefaultContext()
+        command_context = command.GetMyMutableContextFromRoot(context)
+        still = PiecewisePolynomial.FirstOrderHold([0.0, 1.0], np.column_stack([Q_READY] * 2))
+        command.GetInputPort("trajectory").FixValue(command_context, TimedTrajectory(
+            step=1, trajectory=still, carrying=True, supported=supported))
+        simulator = Simulator(diagram, context)
+        simulator.AdvanceTo(1.0)
+        learnt = command_context.get_discrete_state(2).get_value().copy()
+        assert np.all(learnt > 0.01)  # in the air: the sag is being taken out
+        simulator.AdvanceTo(1.0 + 8 * LOAD_TIME)
+        measured[bool(supported)] = arm.GetOutputPort("fr3.position_measured").Eval(
+            arm.GetMyContextFromRoot(context))
+    np.testing.assert_allclose(measured[True], Q_READY - 0.05, atol=2e-3)
+    np.testing.assert_allclose(measured[False], Q_READY, atol=2e-3)
+
+
 #: Where cup seed 2's elbow swung into the faucet at stop 14: the arm at full stretch, the
 #: base joint's inertia 2.3 kg m^2.
 OUTSTRETCHED = np.array([-0.329, 0.995, 0.11, -1.67, 0.605, 0.874, 2.492])

@@ -444,6 +444,51 @@ def test_a_grasp_is_taken_only_if_the_whole_carry_is_free(box_scene, tmp_path):
             assert plan.failure is not None and "carrying: in collision" in plan.failure
 
 
+def test_the_carried_path_says_where_the_held_object_rests_on_its_support(box_scene):
+    """Lifted off the table, set back on it and pressed into it as a demonstration may: the
+    follow's path marks the configurations off the support (`JointPath.air`), and once
+    retimed the arm carries the cube only in between (`TimedTrajectory.supported`, where
+    `FrankaPdCommand`'s load offset learns nothing: cup seed 3, stop 27)."""
+    from dishwash.manipulation.retiming import retime_joint_path, tracking_acceleration_limits
+    from dishwash.world.fr3 import joint_limits, make_control_plant
+
+    root, cube, X_WO = box_scene
+    models = _Models(RigidTransform())
+    table = MeshBody("table", (str(root / "table.obj"),))
+    up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
+    pressed = RigidTransform(X_WO.rotation(), X_WO.translation() - [0.0, 0.0, 0.005])
+    poses = (KeyPose(0.0, X_WO, ("environment",)), KeyPose(1.0, up),
+             KeyPose(2.0, X_WO, ("environment",)), KeyPose(2.5, pressed, ("environment",)))
+    reach = PlanRequest(step=1, kind="reach", q_start=Q_READY, touching=("cube",),
+                        bodies=(table, MeshBody("cube", (str(root / "cube.obj"),), X_WO)),
+                        poses=poses[:1], grasps=tuple(_cube_grasps(cube, X_WO)[:4]),
+                        label="reach")
+    reached = plan_ik(reach, propose(list(poses[:1]), "none", tilt=False), models,
+                      np.random.default_rng(0))
+    assert reached.failure is None
+    held = MeshBody("cube", (str(root / "cube.obj"),), reached.grasp.X_OG.inverse(), "hand")
+    follow = PlanRequest(step=2, kind="follow", q_start=reached.q[-1], bodies=(table, held),
+                         poses=poses, grasps=(reached.grasp,), label="carry")
+    rng = np.random.default_rng(1)
+    plan = plan_ik(follow, propose(list(poses), "none", tilt=False), models, rng)
+    assert plan.failure is None
+    path = plan_path(follow, plan, models, rng)
+    assert path.failure is None and path.carrying
+    air = path.air
+    assert air is not None and len(air) == len(path.waypoints)
+    assert not air[0] and air.any() and not air[-1]  # on the table, lifted, set down
+    plant, fr3, _ = make_control_plant()
+    timed = retime_joint_path(path, velocity_limits=joint_limits(plant, fr3)["velocity"],
+                              acceleration_limits=tracking_acceleration_limits())
+    (a0, b0), (a1, b1) = timed.supported
+    assert a0 == -np.inf and b1 == np.inf and b0 < a1 < timed.start_time + timed.duration
+    set_down = path.waypoints[int(np.flatnonzero(air)[-1]) + 1]
+    np.testing.assert_allclose(timed.q(a1), set_down, atol=2e-3)
+    assert np.abs(timed.q(a1 - 0.2) - set_down).max() > 2e-3  # not there before
+    assert not timed.carrying_at(b0 - 0.01) and timed.carrying_at(b0 + 0.01)
+    assert timed.carrying_at(a1 - 0.01) and not timed.carrying_at(a1 + 0.01)
+
+
 @pytest.mark.parametrize("lifts", [OVER, ()], ids=["lifted over", "the planner's way"])
 def test_where_no_carry_is_clear_another_way_from_the_water_to_the_support_is_taken(
         box_scene, tmp_path, monkeypatch, lifts):

@@ -17,6 +17,7 @@ from dishwash.manipulation.retiming import (
     ToppraRetimer,
     path_through,
     retime,
+    waypoint_s,
 )
 from dishwash.world.fr3 import ACCELERATION_LIMIT, joint_limits, make_control_plant
 
@@ -307,6 +308,10 @@ def test_retime_validates_its_arguments():
         JointPath(waypoints=np.zeros((3, 7)), pace=[0.0, 1.0])
     with pytest.raises(ValueError, match="pace must not decrease"):
         JointPath(waypoints=np.zeros((3, 7)), pace=[0.0, 2.0, 1.0])
+    with pytest.raises(ValueError, match="JointPath.air must be one bool per waypoint"):
+        JointPath(waypoints=np.zeros((3, 7)), air=[True, False])
+    with pytest.raises(ValueError, match="JointPath.air must be one bool per waypoint"):
+        JointPath(waypoints=np.zeros((2, 7)), air=[1.0, 0.0])
 
 
 def eval_retimer(path: JointPath) -> TimedTrajectory:
@@ -329,6 +334,42 @@ def test_toppra_retimer_system():
     np.testing.assert_allclose(out.q(1.5 + out.duration), waypoints[-1], atol=1e-9)
     slow = eval_retimer(JointPath(step=4, waypoints=waypoints, min_duration=20.0))
     assert slow.step == 4 and slow.duration == pytest.approx(20.0, rel=1e-12)
+
+
+def test_waypoint_s_is_the_path_parameter_at_each_waypoint():
+    """s at every waypoint, a still one or one `path_through` drops at the one kept before
+    it; the path passes through each kept waypoint at its s."""
+    w = random_waypoints(2, n=4)
+    waypoints = np.array([w[0], w[1], w[1], w[1] + 0.001, w[2], w[3]])
+    s = waypoint_s(waypoints)
+    path = path_through(waypoints)
+    assert s[1] == s[2] == s[3] and s[0] == 0.0 and s[-1] == pytest.approx(path.end_time())
+    for k in (0, 1, 4, 5):
+        np.testing.assert_allclose(path.value(s[k]).ravel(), waypoints[k], atol=1e-12)
+
+
+def test_the_retimer_times_where_a_carried_object_rests_on_a_support():
+    """A carrying path set down at its second waypoint and lifted after its third: supported
+    from reaching the one to leaving the other, in sim time; a run to the end is supported
+    for ever after (the trajectory holds its end), and a path that carries nothing, or
+    says nothing of the air, has no such times."""
+    waypoints = random_waypoints(4, n=5)
+    air = [True, False, False, True, False]
+    out = eval_retimer(JointPath(step=2, start_time=3.0, waypoints=waypoints, carrying=True,
+                                 air=air))
+    (a, b), (c, d) = out.supported
+    assert 3.0 < a < b < c < d == np.inf
+    assert c == pytest.approx(3.0 + out.duration, abs=2e-3)  # the set-down at the end
+    for t, k in ((a, 1), (b, 2), (c, 4)):
+        np.testing.assert_allclose(out.q(t), waypoints[k], atol=5e-3)
+    assert np.abs(out.q(a - 0.2) - waypoints[1]).max() > 5e-3
+    assert np.abs(out.q(b + 0.2) - waypoints[2]).max() > 5e-3
+    assert out.carrying_at(a - 0.01) and not out.carrying_at((a + b) / 2)
+    assert out.carrying_at((b + c) / 2) and not out.carrying_at(c + 100.0)
+    for path in (JointPath(waypoints=waypoints, air=air),
+                 JointPath(waypoints=waypoints, carrying=True)):
+        timed = eval_retimer(path)
+        assert timed.supported == () and timed.carrying_at(a) == path.carrying
 
 
 def test_toppra_retimer_passes_failures_through(monkeypatch):

@@ -226,8 +226,12 @@ class FrankaPdCommand(LeafSystem):
     joint's offset within `max_offset` rad), learnt while the motion is slow (`LOAD_SPEED`)
     and held while it is fast: the sag of a steady load goes in a few seconds. Other
     trajectories let the offset decay at the same rate (a push against the lever would wind
-    it up, and the arm would lunge when the lever gave way). The offset is applied before
-    the rate limits, so the stream stays within them; while a failure is held it is kept.
+    it up, and the arm would lunge when the lever gave way), and so does a carrying one
+    while the held object rests on a support (`TimedTrajectory.supported`: set down on the
+    rack and pressed into it as the demonstration was, the arm lagged its command, and the
+    offset would learn that lag as a load and press harder and harder). The offset is
+    applied before the rate limits, so the stream stays within them; while a failure is
+    held it is kept.
 
     A TimedTrajectory without a trajectory (a failure) holds the last commanded position
     (braking to rest first if it arrives mid-motion) and the last hand command. The outputs come
@@ -302,12 +306,13 @@ class FrankaPdCommand(LeafSystem):
             opening = message.opening if abs(gap) <= step else opening + np.sign(gap) * step
             discrete_state.set_value(self._hand, [opening, message.force])
             slow = np.max(np.abs(desired[0] - desired[1])) / PERIOD < LOAD_SPEED
-            if message.carrying and slow and self._measured.HasValue(context):
+            carrying = message.carrying_at(context.get_time())
+            if carrying and slow and self._measured.HasValue(context):
                 measured = self._measured.Eval(context)
                 gap = desired[1] - measured  # where the arm should be now
                 offset = np.clip(offset + PERIOD / self.load_times(measured) * gap,
                                  -self._max_offset, self._max_offset)
-            elif not message.carrying:  # nothing held (or pushed against: no windup)
+            elif not carrying:  # nothing held, or set on a support (or pushed: no windup)
                 offset = offset * (1.0 - PERIOD / self._load_time)
             discrete_state.set_value(self._offset, offset)
         # The offset never takes a target nearer a joint limit than LIMIT_MARGIN (at the

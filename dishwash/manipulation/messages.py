@@ -40,7 +40,15 @@ class TimedTrajectory:
     opening: float = 0.08
     force: float = 40.0
     failure: str | None = None
-    carrying: bool = False  # the hand holds an object in the air: FrankaPdCommand's load
+    carrying: bool = False  # the hand holds an object: FrankaPdCommand's load
+    # sim-time intervals (start, end) in which the object held rests on a support (the
+    # support, not the arm, takes its weight there): `carrying_at`
+    supported: tuple = ()
+
+    def carrying_at(self, t: float) -> bool:
+        """Does the arm carry the held object's weight at sim time t (it is `carrying`, and
+        the object is not resting on a support then)?"""
+        return self.carrying and not any(a <= t <= b for a, b in self.supported)
 
     @property
     def duration(self) -> float:

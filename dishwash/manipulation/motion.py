@@ -715,14 +715,17 @@ def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) 
         if home is None:
             return JointPath(**message, failure="motion planning: no path home")
         path += list(home[1:])
+    lead = len(path) - (len(q) - 1)  # a follow's waypoints up to its first configuration
     if request.kind == "follow" and plan.times:
         # the demonstration's pace: from the start to the first configuration, none
-        lead = len(path) - (len(q) - 1)
         message["pace"] = np.concatenate([[plan.times[0]] * lead, plan.times[1:]])
     elif request.kind == "move" and request.retreat > 0:
         # the back-out slowly (to its end, `last` - 1), the way home as fast as it goes
         out = request.retreat / RETREAT_SPEED
         message["pace"] = out * np.minimum(1.0, np.arange(len(path)) / (last - 1))
+    if message["carrying"] and len(plan.air) == len(q):
+        # off its support or on it: where the load offset learns the held object's weight
+        message["air"] = np.array([plan.air[0]] * lead + list(plan.air[1:]), dtype=bool)
     return JointPath(**message, waypoints=np.asarray(path))
 
 

@@ -95,7 +95,10 @@ class JointPath:
     opening: float = 0.08
     force: float = 40.0
     failure: str | None = None
-    carrying: bool = False  # the hand holds an object in the air (its load is taken out)
+    carrying: bool = False  # the hand holds an object (its load is taken out)
+    # for a carrying path, which waypoints hold the object in the air, off every support
+    # (None: all of them); the retimer turns the rest into `TimedTrajectory.supported`
+    air: np.ndarray | None = None
     # s at each waypoint (non-decreasing): no stretch of the path is followed faster than
     # its pace (`retime`): a maintained contact's is the demonstration's time, a retreat's
     # its back-out at RETREAT_SPEED
@@ -121,6 +124,14 @@ class JointPath:
                 raise ValueError("JointPath.pace must not decrease")
             pace.flags.writeable = False
             object.__setattr__(self, "pace", pace)
+        if self.air is not None:
+            air = np.array(self.air)
+            if air.shape != (len(waypoints),) or air.dtype != bool:
+                raise ValueError(f"JointPath.air must be one bool per waypoint "
+                                 f"({len(waypoints)}), got {air.dtype} of shape "
+                                 f"{np.shape(self.air)}")
+            air.flags.writeable = False
+            object.__setattr__(self, "air", air)
 
 
 def path_through(waypoints: np.ndarray, pace=None) -> PiecewisePolynomial:
@@ -138,17 +149,10 @@ def path_through(waypoints: np.ndarray, pace=None) -> PiecewisePolynomial:
     `pace` (one time per waypoint, non-decreasing) is added as the path's last row, for
     `retime(..., paced=True)`; the parameterization is the joints' distance alone, and the
     pace, shape-preserving too, never decreases along it."""
-    q = np.array(waypoints, dtype=float, ndmin=2)
-    if q.ndim != 2 or len(q) == 0 or not np.all(np.isfinite(q)):
-        raise ValueError(f"waypoints must be a finite N x dof array (N >= 1), got shape "
-                         f"{np.shape(waypoints)}")
+    q = _waypoints(waypoints)
     rows = q if pace is None else np.column_stack([q, np.asarray(pace, dtype=float)])
-    moved = np.concatenate([[True], np.linalg.norm(np.diff(q, axis=0), axis=1)
-                            > _STILL_TOLERANCE])
-    q, rows = q[moved], rows[moved]
-    if len(q) > 2:
-        kept = _kept(q, _MIN_STEP)
-        q, rows = q[kept], rows[kept]
+    kept = _kept_waypoints(q)
+    q, rows = q[kept], rows[kept]
     if len(q) == 1:
         return PiecewisePolynomial.FirstOrderHold([0.0, 1.0],
                                                   np.column_stack([rows[0], rows[0]]))
@@ -156,6 +160,60 @@ def path_through(waypoints: np.ndarray, pace=None) -> PiecewisePolynomial:
     if len(q) == 2:
         return PiecewisePolynomial.CubicHermite(s, rows.T, np.zeros_like(rows.T))
     return PiecewisePolynomial.CubicShapePreserving(s, rows.T, zero_end_point_derivatives=True)
+
+
+def _waypoints(waypoints) -> np.ndarray:
+    q = np.array(waypoints, dtype=float, ndmin=2)
+    if q.ndim != 2 or len(q) == 0 or not np.all(np.isfinite(q)):
+        raise ValueError(f"waypoints must be a finite N x dof array (N >= 1), got shape "
+                         f"{np.shape(waypoints)}")
+    return q
+
+
+def _kept_waypoints(q: np.ndarray) -> np.ndarray:
+    """The indices of the waypoints `path_through` keeps: each that moves, and of three or
+    more, those more than _MIN_STEP from the last one kept (`_kept`)."""
+    moved = np.flatnonzero(np.concatenate([[True], np.linalg.norm(np.diff(q, axis=0), axis=1)
+                                           > _STILL_TOLERANCE]))
+    return moved[_kept(q[moved], _MIN_STEP)] if len(moved) > 2 else moved
+
+
+def waypoint_s(waypoints) -> np.ndarray:
+    """The parameter s (rad) of `path_through(waypoints)` at each waypoint; one it drops (still,
+    or within _MIN_STEP of the one kept before it) at that kept one's s."""
+    q = _waypoints(waypoints)
+    kept = _kept_waypoints(q)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q[kept], axis=0), axis=1))])
+    return s[np.searchsorted(kept, np.arange(len(q)), side="right") - 1]
+
+
+def supported_intervals(air, waypoints, trajectory: Trajectory,
+                        resolution: float = 0.001) -> tuple:
+    """The times (of `trajectory`, retimed from `path_through(waypoints)`) over which each run
+    of waypoints not in the `air` (a held object on a support) is followed, (start, end):
+    from reaching the run's first waypoint to leaving its last, found on a `resolution` s
+    grid; a run at the start from -inf, and one at the end to +inf (the trajectory holds
+    its end)."""
+    on = ~np.asarray(air, dtype=bool)
+    if not on.any():
+        return ()
+    s_at = waypoint_s(waypoints)
+    t0, t1 = trajectory.start_time(), trajectory.end_time()
+    t = np.linspace(t0, t1, max(2, int(np.ceil((t1 - t0) / resolution)) + 1))
+    if isinstance(trajectory, PathParameterizedTrajectory):
+        s = np.maximum.accumulate(trajectory.time_scaling().vector_values(t)[0])
+    else:  # a path that does not move (`retime` holds it)
+        s = np.zeros_like(t)
+    edges = np.diff(np.concatenate([[0], on.astype(int), [0]]))
+    intervals = []
+    for first, last in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1,
+                           strict=True):
+        reach = -np.inf if first == 0 else t[min(np.searchsorted(s, s_at[first] - 1e-9),
+                                                 len(t) - 1)]
+        leave = np.inf if last == len(on) - 1 else t[
+            max(np.searchsorted(s, s_at[last] + 1e-9, side="right") - 1, 0)]
+        intervals.append((float(reach), float(leave)))
+    return tuple(intervals)
 
 
 def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
@@ -442,7 +500,8 @@ class ToppraRetimer(LeafSystem):
     def _calc(self, context, output) -> None:
         path = self._path_port.Eval(context)
         key = (path.step, path.start_time, path.failure, path.min_duration,
-               path.waypoints.tobytes(), None if path.pace is None else path.pace.tobytes())
+               path.waypoints.tobytes(), None if path.pace is None else path.pace.tobytes(),
+               path.carrying, None if path.air is None else path.air.tobytes())
         output.set_value(self._memo.get(key, lambda: retime_joint_path(
             path, velocity_limits=self._v_max, acceleration_limits=self._a_max,
             margin=self._margin)))
@@ -480,4 +539,9 @@ def retime_joint_path(path: JointPath, *, velocity_limits, acceleration_limits,
         return TimedTrajectory(**message, failure=f"retiming: {e}")
     logger.debug("step %d: retimed in %.3f s (optimal %.3f s, %s grid)", path.step,
                  retimed.duration, retimed.optimal_duration, retimed.grid)
-    return TimedTrajectory(**message, trajectory=retimed.trajectory)
+    supported = ()
+    if path.carrying and path.air is not None:
+        t0 = path.start_time - retimed.trajectory.start_time()  # sim time of its t = 0
+        supported = tuple((t0 + a, t0 + b) for a, b in
+                          supported_intervals(path.air, path.waypoints, retimed.trajectory))
+    return TimedTrajectory(**message, trajectory=retimed.trajectory, supported=supported)
