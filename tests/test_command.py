@@ -277,6 +277,18 @@ class _SaggingArm(LeafSystem):
             lambda context, out: out.SetFromVector(self._command.Eval(context) - self._sag))
 
 
+def _on_a_sagging_arm(q0: np.ndarray, sag) -> tuple:
+    """A FrankaPdCommand starting at q0 in a loop with a `_SaggingArm` (sag rad below the
+    command): (builder, command, arm)."""
+    builder = DiagramBuilder()
+    command = builder.AddSystem(FrankaPdCommand(q0))
+    arm = builder.AddSystem(_SaggingArm(np.broadcast_to(sag, (7,))))
+    builder.Connect(command.GetOutputPort("fr3.position"), arm.GetInputPort("fr3.position"))
+    builder.Connect(arm.GetOutputPort("fr3.position_measured"),
+                    command.GetInputPort("fr3.position_measured"))
+    return builder, command, arm
+
+
 @pytest.mark.parametrize("sag, carrying, left", [(0.08, True, 0.0), (0.4, True, 0.4 - MAX_OFFSET),
                                                 (0.08, False, 0.08), ("limit", True, None)])
 def test_a_load_the_arm_does_not_know_is_taken_out(sag, carrying, left):
@@ -286,12 +298,7 @@ def test_a_load_the_arm_does_not_know_is_taken_out(sag, carrying, left):
     q0 = Q_READY.copy()
     if sag == "limit":  # joint 1 held 1 cm inside its upper limit, sagging 10 cm-rad below
         q0[0], sag = LIMITS.upper[0] - 0.01, np.eye(7)[0] * 0.1
-    builder = DiagramBuilder()
-    command = builder.AddSystem(FrankaPdCommand(q0))
-    arm = builder.AddSystem(_SaggingArm(np.broadcast_to(sag, (7,))))
-    builder.Connect(command.GetOutputPort("fr3.position"), arm.GetInputPort("fr3.position"))
-    builder.Connect(arm.GetOutputPort("fr3.position_measured"),
-                    command.GetInputPort("fr3.position_measured"))
+    builder, command, arm = _on_a_sagging_arm(q0, sag)
     log = LogVectorOutput(arm.GetOutputPort("fr3.position_measured"), builder, PERIOD)
     commanded = LogVectorOutput(command.GetOutputPort("fr3.position"), builder, PERIOD)
     diagram = builder.Build()
@@ -319,12 +326,7 @@ def test_the_load_offset_learns_nothing_while_the_held_object_rests_on_a_support
     no `supported` interval it winds up and takes the whole gap out."""
     measured = {}
     for supported in (((1.0, np.inf),), ()):
-        builder = DiagramBuilder()
-        command = builder.AddSystem(FrankaPdCommand(Q_READY))
-        arm = builder.AddSystem(_SaggingArm(np.full(7, 0.05)))
-        builder.Connect(command.GetOutputPort("fr3.position"), arm.GetInputPort("fr3.position"))
-        builder.Connect(arm.GetOutputPort("fr3.position_measured"),
-                        command.GetInputPort("fr3.position_measured"))
+        builder, command, arm = _on_a_sagging_arm(Q_READY, 0.05)
         diagram = builder.Build()
         context = diagram.CreateDefaultContext()
         command_context = command.GetMyMutableContextFromRoot(context)
@@ -383,12 +385,7 @@ def test_the_load_offset_holds_while_the_motion_is_fast():
     q1 = Q_READY + np.eye(7)[0] * 0.5
     move = PiecewisePolynomial.FirstOrderHold([0.0, 1.0], np.column_stack([Q_READY, q1]))
     assert 0.5 > LOAD_SPEED
-    builder = DiagramBuilder()
-    command = builder.AddSystem(FrankaPdCommand(Q_READY))
-    arm = builder.AddSystem(_SaggingArm(np.full(7, 0.05)))
-    builder.Connect(command.GetOutputPort("fr3.position"), arm.GetInputPort("fr3.position"))
-    builder.Connect(arm.GetOutputPort("fr3.position_measured"),
-                    command.GetInputPort("fr3.position_measured"))
+    builder, command, arm = _on_a_sagging_arm(Q_READY, 0.05)
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
     command_context = command.GetMyMutableContextFromRoot(context)
