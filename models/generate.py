@@ -164,8 +164,8 @@ def _box(name, xyz, rpy, size, rgba, collide=True) -> str:
     return out
 
 
-PAD_SPHERE = 0.002
-PAD_GRID = (3, 2)  # spheres along the pad's length, across its width
+PAD_SPHERE = 0.003
+PAD_GRID = (4, 3)  # spheres along the pad's length, across its width
 
 
 def _pad_spheres(side: str, sign: int) -> str:
