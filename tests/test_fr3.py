@@ -85,6 +85,40 @@ def test_pads_meet_at_zero_opening(control):
     np.testing.assert_allclose((left + right) / 2, tcp, atol=1e-9)
 
 
+def test_no_part_of_a_dish_fits_between_the_pad_spheres():
+    """Each pad's spheres stand in rows and columns so close that no channel between two
+    neighbouring rows or columns (surface to surface) is as wide as the thinnest part of a
+    dish, the fork's 3.5 mm tines. With a 3 x 2 grid of 2 mm spheres the channel across a
+    pad was 12 mm wide: cup seed 3's 12 mm handle bar wedged in it, and the finger dragged
+    the cup over as the hand let go and backed out (stop 28)."""
+    import xml.etree.ElementTree as ET
+
+    from dishwash.world.dishes import DISHES, fork_boxes
+
+    thinnest = min(min(size[:2]) for spec in DISHES.values() if spec.kind == "fork"
+                   for _, size in fork_boxes(spec))
+    root = ET.parse(fr3.HAND_URDF).getroot()
+    pads = 0
+    for link in root.iter("link"):
+        spheres = [(np.array(c.find("origin").get("xyz").split(), float),
+                    float(c.find("geometry/sphere").get("radius")))
+                   for c in link.iter("collision") if "pad_sphere" in c.get("name")]
+        if not spheres:
+            continue
+        pads += 1
+        centres = np.array([p for p, _ in spheres])
+        radius = max(r for _, r in spheres)
+        assert len(spheres) >= 6 and np.ptp(centres[:, 1]) < 1e-12  # all in the pad's plane
+        # the grid's own axes, along and across the bent pad: the x-z plane's principal axes
+        xz = centres[:, [0, 2]] - centres[:, [0, 2]].mean(axis=0)
+        grid = xz @ np.linalg.svd(xz, full_matrices=False)[2].T
+        for axis in range(2):
+            lines = np.unique(grid[:, axis].round(6))
+            assert len(lines) >= 2
+            assert np.diff(lines).max() - 2 * radius < thinnest, (link.get("name"), axis)
+    assert pads == 2
+
+
 def test_hand_mounted_rotated_on_flange(control):
     plant, _, _ = control
     context = plant.CreateDefaultContext()
