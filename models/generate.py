@@ -164,6 +164,9 @@ def _box(name, xyz, rpy, size, rgba, collide=True) -> str:
     return out
 
 
+# The spheres stand 8 mm apart along the pad and 7 mm across it, so the channels between
+# them (2 and 1 mm) are narrower than any part of a dish: a 3 x 2 grid of 2 mm spheres left
+# one 12 mm wide across the pad, and a cup's 12 mm handle bar wedged in it (stop 28).
 PAD_SPHERE = 0.003
 PAD_GRID = (4, 3)  # spheres along the pad's length, across its width
 
