@@ -475,7 +475,9 @@ class ToppraRetimer(LeafSystem):
         output_ports:
         - trajectory
 
-    The output carries the path's step, start time, hand opening and force. A path with its
+    The output carries the path's step, start time, hand opening and force, whether it is
+    carrying, and for a carrying path with its `air` given, the sim-time intervals in which
+    the held object rests on a support (`supported_intervals`). A path with its
     `failure` set comes out with `failure` set and no trajectory (one Toppra cannot retime on
     any grid follows a smoothstep in time instead: see `retime`).
     Drake's cache and a `StepMemo` compute each retiming once per path.
