@@ -151,12 +151,11 @@ def path_through(waypoints: np.ndarray, pace=None) -> PiecewisePolynomial:
     pace, shape-preserving too, never decreases along it."""
     q = _waypoints(waypoints)
     rows = q if pace is None else np.column_stack([q, np.asarray(pace, dtype=float)])
-    kept = _kept_waypoints(q)
+    kept, s = _kept_waypoints(q)
     q, rows = q[kept], rows[kept]
     if len(q) == 1:
         return PiecewisePolynomial.FirstOrderHold([0.0, 1.0],
                                                   np.column_stack([rows[0], rows[0]]))
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
     if len(q) == 2:
         return PiecewisePolynomial.CubicHermite(s, rows.T, np.zeros_like(rows.T))
     return PiecewisePolynomial.CubicShapePreserving(s, rows.T, zero_end_point_derivatives=True)
@@ -170,20 +169,22 @@ def _waypoints(waypoints) -> np.ndarray:
     return q
 
 
-def _kept_waypoints(q: np.ndarray) -> np.ndarray:
-    """The indices of the waypoints `path_through` keeps: each that moves, and of three or
-    more, those more than _MIN_STEP from the last one kept (`_kept`)."""
+def _kept_waypoints(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The indices of the waypoints `path_through` keeps (each that moves, and of three or
+    more, those more than _MIN_STEP from the last one kept: `_kept`), and the path's
+    parameter s at each: the joints' distance along them."""
     moved = np.flatnonzero(np.concatenate([[True], np.linalg.norm(np.diff(q, axis=0), axis=1)
                                            > _STILL_TOLERANCE]))
-    return moved[_kept(q[moved], _MIN_STEP)] if len(moved) > 2 else moved
+    kept = moved[_kept(q[moved], _MIN_STEP)] if len(moved) > 2 else moved
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q[kept], axis=0), axis=1))])
+    return kept, s
 
 
 def waypoint_s(waypoints) -> np.ndarray:
     """The parameter s (rad) of `path_through(waypoints)` at each waypoint; one it drops (still,
     or within _MIN_STEP of the one kept before it) at that kept one's s."""
     q = _waypoints(waypoints)
-    kept = _kept_waypoints(q)
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q[kept], axis=0), axis=1))])
+    kept, s = _kept_waypoints(q)
     return s[np.searchsorted(kept, np.arange(len(q)), side="right") - 1]
 
 
