@@ -18,9 +18,15 @@ from pydrake.common.eigen_geometry import AngleAxis, Quaternion
 from pydrake.math import RigidTransform, RotationMatrix
 
 from dishwash.world.demo_scene import CONTACT_DISTANCE
-from dishwash.world.dishes import DIRT_BAND, base_radius, inner_wall
+from dishwash.world.dishes import DIRT_BAND, base_radius, fork_half_width, inner_wall
 from dishwash.world.hand import FINGERS, OPEN, POINT, Grip, pinch
-from dishwash.world.kitchens import lever_push_point
+from dishwash.world.kitchens import (
+    RACK_TRAY_TOP,
+    RACK_WIRE_SIZE,
+    RACK_WIRE_TOP,
+    lever_push_point,
+    rack_wire_xs,
+)
 from dishwash.world.washing import WASH_TIME
 
 TASKS = {"wash_bowl": "bowl", "wash_cup": "cup", "wash_fork": "fork"}
@@ -29,6 +35,8 @@ RINSE_DROP = 0.17  # m from the outlet down to a fork's dirt spot under the stre
 # A sweep is lower and tips the wall up less: 17 cm under the outlet, tipped up to 0.5, the
 # FR3's hand holding a cup met the spout at 29 of 61 poses of the sweep (offline IK in the
 # lab scene of seed 1), at 22 cm and 0.25 at none; the stream still washes every spot.
+TRAY_WIRE_ROOM = 0.006  # m kept clear between a dish on the rack's tray and the wires beside it
+RACK_BALANCE = 0.005  # m: a dish rests on wires at least this far either side of its centre
 SWEEP_DROP = 0.22  # m from the outlet down to the wall's point under the stream
 SWEEP_MIN_UP = 0.25  # the wall under the stream is tipped up to face up at least this much
 SWEEP_SPEED = 0.025  # m/s along the inner wall: a dirt spot is in the splash for about 2 s
@@ -319,6 +327,40 @@ def rinse_sweep(kitchen, spec, X_WO: RigidTransform, phi0: float = 0.0,
     return at, length / SWEEP_SPEED / (1 - RAMP)
 
 
+def rack_rest(k, spec, R_WO: RotationMatrix, jitter: np.ndarray) -> np.ndarray:
+    """Where a dish is set down in the rack, its frame O at its base: at the rack's centre
+    moved by `jitter` (x, y), on the wires, where it rests on wires either side of its centre.
+    A dish that would balance on one wire (it tips off it) is moved to the nearest place
+    where it rests on two; one too narrow to span two (a fork along the wires) lies flat on
+    the tray in the gap between the nearest two, clear of both."""
+    rx, ry = k.rack_center
+    x, y = rx + jitter[0], ry + jitter[1]
+    xs, half_wire = rack_wire_xs(k), RACK_WIRE_SIZE[0] / 2
+    if spec.kind == "fork":  # its extent across the wires
+        half = fork_half_width(spec) if abs(R_WO.col(0)[1]) > math.cos(math.pi / 4) else spec.radius
+    else:
+        half = base_radius(spec)
+
+    def on_two_wires(x: float) -> bool:
+        under = xs[np.abs(xs - x) < half + half_wire]
+        return bool(np.any(under < x - RACK_BALANCE) and np.any(under > x + RACK_BALANCE))
+
+    gap = xs[1] - xs[0] - 2 * half_wire
+    if not on_two_wires(x) and half + TRAY_WIRE_ROOM <= gap / 2:
+        gaps = (xs[1:] + xs[:-1]) / 2
+        g = gaps[np.argmin(np.abs(gaps - x))]
+        room = gap / 2 - half - TRAY_WIRE_ROOM
+        return np.array([g + np.clip(x - g, -room, room), y,
+                         k.counter_height + (RACK_TRAY_TOP + 0.0005)])
+    if not on_two_wires(x):
+        rests = [x + d for d in np.arange(-gap, gap, 0.001) if on_two_wires(x + d)]
+        if not rests:
+            raise ValueError(f"the rack has no place where a {spec.kind} {2 * half * 100:.1f} cm "
+                             "across rests: too wide for a gap, too narrow for two wires")
+        x = min(rests, key=lambda c: abs(c - x))
+    return np.array([x, y, k.counter_height + (RACK_WIRE_TOP + 0.0005)])
+
+
 def wash_and_put_away(w: ScriptWriter, dish: str, spec, X_WO0: RigidTransform,
                       X_WP: RigidTransform, gap: float, neutral: RigidTransform,
                       dirt_O: np.ndarray, normals_O: np.ndarray, pour_axis) -> None:
@@ -364,9 +406,8 @@ def wash_and_put_away(w: ScriptWriter, dish: str, spec, X_WO0: RigidTransform,
     w.hold("let it drain", 0.6)
     w.rotate_about("turn it back", grip_point, axis, -flip, 1.0)
     # Into the rack, upright.
-    (rx, ry) = k.rack_center
     yaw_R = X_WO0.rotation()
-    rack = RigidTransform(yaw_R, [rx, ry, k.counter_height + 0.0205] + w.jitter(0.01) * [1, 1, 0])
+    rack = RigidTransform(yaw_R, rack_rest(k, spec, yaw_R, w.jitter(0.01)))
     above = RigidTransform(yaw_R, rack.translation() + [0, 0, 0.15])
     w.move_dish(f"carry the {dish} to the rack", above, 1.6)
     w.move_dish(f"set the {dish} down", rack, 0.8)

@@ -109,6 +109,11 @@ def fork_boxes(spec: DishSpec):
     return parts
 
 
+def fork_half_width(spec: DishSpec) -> float:
+    """Half the fork's widest extent across its length (the tines or the neck), m."""
+    return max(abs(c[1]) + size[1] / 2 for c, size in fork_boxes(spec))
+
+
 def _collision_boxes(spec: DishSpec):
     """(xyz, rpy, size) of the collision boxes in O."""
     if spec.kind == "fork":

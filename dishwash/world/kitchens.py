@@ -201,18 +201,31 @@ def lever_push_point(k: KitchenSpec, turn_on: bool) -> tuple[np.ndarray, np.ndar
     return np.array([cx - 0.35 * sx, cy, cz + sign * sz / 2]), np.array([0.0, 0.0, sign])
 
 
+# The drying rack: a tray, four rails round it and wires along y across the tray.
+RACK_TRAY_TOP = 0.012  # m above the counter
+RACK_WIRE_SIZE = (0.006, 0.008)  # m: width (along x) and height, on the tray
+RACK_WIRE_TOP = RACK_TRAY_TOP + RACK_WIRE_SIZE[1]
+
+
+def rack_wire_xs(k: KitchenSpec) -> np.ndarray:
+    """The x of each rack wire's centre line (the wires run along y)."""
+    rx, lx = k.rack_center[0], k.rack_size[0]
+    return rx + np.linspace(-lx / 2 + 0.04, lx / 2 - 0.04, 6)
+
+
 def _rack(k: KitchenSpec) -> str:
     (rx, ry), (lx, ly) = k.rack_center, k.rack_size
     H = k.counter_height
     rgba = (*k.rack_rgb, 1)
-    parts = [box("tray", (rx, ry, H + 0.006), (lx, ly, 0.012), rgba)]
+    parts = [box("tray", (rx, ry, H + RACK_TRAY_TOP / 2), (lx, ly, RACK_TRAY_TOP), rgba)]
     rail_h = 0.05
     for i, (dx, dy, sx, sy) in enumerate([(lx / 2, 0, 0.008, ly), (-lx / 2, 0, 0.008, ly),
                                           (0, ly / 2, lx, 0.008), (0, -ly / 2, lx, 0.008)]):
-        parts.append(box(f"rail{i}", (rx + dx, ry + dy, H + 0.012 + rail_h / 2),
+        parts.append(box(f"rail{i}", (rx + dx, ry + dy, H + RACK_TRAY_TOP + rail_h / 2),
                          (sx, sy, rail_h), rgba))
-    for i, dx in enumerate(np.linspace(-lx / 2 + 0.04, lx / 2 - 0.04, 6)):
-        parts.append(box(f"wire{i}", (rx + dx, ry, H + 0.016), (0.006, ly, 0.008), rgba))
+    wx, wz = RACK_WIRE_SIZE
+    for i, x in enumerate(rack_wire_xs(k)):
+        parts.append(box(f"wire{i}", (x, ry, H + RACK_TRAY_TOP + wz / 2), (wx, ly, wz), rgba))
     return "".join(parts)
 
 
