@@ -21,7 +21,6 @@ from dishwash.world.demo_scene import CONTACT_DISTANCE
 from dishwash.world.dishes import DIRT_BAND, base_radius, fork_half_width, inner_wall
 from dishwash.world.hand import FINGERS, OPEN, POINT, Grip, pinch
 from dishwash.world.kitchens import (
-    RACK_TRAY_TOP,
     RACK_WIRE_SIZE,
     RACK_WIRE_TOP,
     lever_push_point,
@@ -35,7 +34,6 @@ RINSE_DROP = 0.17  # m from the outlet down to a fork's dirt spot under the stre
 # A sweep is lower and tips the wall up less: 17 cm under the outlet, tipped up to 0.5, the
 # FR3's hand holding a cup met the spout at 29 of 61 poses of the sweep (offline IK in the
 # lab scene of seed 1), at 22 cm and 0.25 at none; the stream still washes every spot.
-TRAY_WIRE_ROOM = 0.006  # m kept clear between a dish on the rack's tray and the wires beside it
 RACK_BALANCE = 0.005  # m: a dish rests on wires at least this far either side of its centre
 SWEEP_DROP = 0.22  # m from the outlet down to the wall's point under the stream
 SWEEP_MIN_UP = 0.25  # the wall under the stream is tipped up to face up at least this much
@@ -327,12 +325,23 @@ def rinse_sweep(kitchen, spec, X_WO: RigidTransform, phi0: float = 0.0,
     return at, length / SWEEP_SPEED / (1 - RAMP)
 
 
+def rack_turn(spec, R_WO: RotationMatrix) -> RotationMatrix:
+    """How a dish is turned to go into the rack: as it was on the counter, except a fork
+    lying along the wires (within 45 degrees of them), which is turned to lie across them,
+    its tines toward the wall. Along the wires a fork is narrower than their gap: on one it
+    rolls off onto its side, between two it lies on the tray, lower than a camera-built
+    model of the rack tells from its wires."""
+    along_wires = abs(R_WO.col(0)[1]) > math.cos(math.pi / 4)
+    if spec.kind != "fork" or not along_wires:
+        return R_WO
+    x = R_WO.col(0)
+    return RotationMatrix.MakeZRotation(-math.atan2(x[1], x[0])).multiply(R_WO)
+
+
 def rack_rest(k, spec, R_WO: RotationMatrix, jitter: np.ndarray) -> np.ndarray:
-    """Where a dish is set down in the rack, its frame O at its base: at the rack's centre
-    moved by `jitter` (x, y), on the wires, where it rests on wires either side of its centre.
-    A dish that would balance on one wire (it tips off it) is moved to the nearest place
-    where it rests on two; one too narrow to span two (a fork along the wires) lies flat on
-    the tray in the gap between the nearest two, clear of both."""
+    """Where a dish turned to `R_WO` is set down in the rack, its frame O at its base: on
+    the wires at the rack's centre moved by `jitter` (x, y), or, where it would balance on
+    one wire there (and tip off it), at the nearest place where it rests on two."""
     rx, ry = k.rack_center
     x, y = rx + jitter[0], ry + jitter[1]
     xs, half_wire = rack_wire_xs(k), RACK_WIRE_SIZE[0] / 2
@@ -345,18 +354,12 @@ def rack_rest(k, spec, R_WO: RotationMatrix, jitter: np.ndarray) -> np.ndarray:
         under = xs[np.abs(xs - x) < half + half_wire]
         return bool(np.any(under < x - RACK_BALANCE) and np.any(under > x + RACK_BALANCE))
 
-    gap = xs[1] - xs[0] - 2 * half_wire
-    if not on_two_wires(x) and half + TRAY_WIRE_ROOM <= gap / 2:
-        gaps = (xs[1:] + xs[:-1]) / 2
-        g = gaps[np.argmin(np.abs(gaps - x))]
-        room = gap / 2 - half - TRAY_WIRE_ROOM
-        return np.array([g + np.clip(x - g, -room, room), y,
-                         k.counter_height + (RACK_TRAY_TOP + 0.0005)])
     if not on_two_wires(x):
-        rests = [x + d for d in np.arange(-gap, gap, 0.001) if on_two_wires(x + d)]
+        spacing = xs[1] - xs[0]
+        rests = [x + d for d in np.arange(-spacing, spacing, 0.001) if on_two_wires(x + d)]
         if not rests:
             raise ValueError(f"the rack has no place where a {spec.kind} {2 * half * 100:.1f} cm "
-                             "across rests: too wide for a gap, too narrow for two wires")
+                             "across rests on two wires")
         x = min(rests, key=lambda c: abs(c - x))
     return np.array([x, y, k.counter_height + (RACK_WIRE_TOP + 0.0005)])
 
@@ -406,7 +409,7 @@ def wash_and_put_away(w: ScriptWriter, dish: str, spec, X_WO0: RigidTransform,
     w.hold("let it drain", 0.6)
     w.rotate_about("turn it back", grip_point, axis, -flip, 1.0)
     # Into the rack, upright.
-    yaw_R = X_WO0.rotation()
+    yaw_R = rack_turn(spec, X_WO0.rotation())
     rack = RigidTransform(yaw_R, rack_rest(k, spec, yaw_R, w.jitter(0.01)))
     above = RigidTransform(yaw_R, rack.translation() + [0, 0, 0.15])
     w.move_dish(f"carry the {dish} to the rack", above, 1.6)
