@@ -7,13 +7,12 @@ import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import DiagramBuilder
 
 from dishwash.recording.script import rack_rest, rack_turn
 from dishwash.recording.synth import demo_scenario
 from dishwash.world.dishes import DISHES
 from dishwash.world.station import hold_still, make_sim_station
-from dishwash.world.tasks import TaskMonitor, in_rack, task_for
+from dishwash.world.tasks import in_rack, task_for
 from dishwash.world.washing import tilt
 
 from conftest import small
@@ -22,15 +21,11 @@ from conftest import small
 def settle(task: str, jitter_x: float) -> tuple[RigidTransform, RigidTransform, bool]:
     """Where the script sets `task`'s dish down in the lab's rack (moved by `jitter_x`), and
     where the dish is after 1 s let go there; and whether the Place check holds."""
-    builder = DiagramBuilder()
-    station = builder.AddSystem(make_sim_station(
-        scenario=demo_scenario(small(cameras=1, width=32, height=24), task)))
+    station = make_sim_station(
+        scenario=demo_scenario(small(cameras=1, width=32, height=24), task))
     spec_task = task_for(station)
-    monitor = builder.AddSystem(TaskMonitor(spec_task))
-    builder.Connect(station.GetOutputPort("world_state"), monitor.get_input_port())
-    diagram = builder.Build()
-    context = diagram.CreateDefaultContext()
-    hold_still(station, station.GetMyContextFromRoot(context))
+    context = station.CreateDefaultContext()
+    hold_still(station, context)
     placement = station.scenario.dishes[0]
     spec = DISHES[placement.dish]
     R = rack_turn(spec, RollPitchYaw(np.radians(placement.rpy_deg)).ToRotationMatrix())
@@ -38,10 +33,11 @@ def settle(task: str, jitter_x: float) -> tuple[RigidTransform, RigidTransform, 
                                         np.array([jitter_x, 0.0, 0.0])))
     plant = station.plant()
     body = plant.GetBodyByName(spec_task.dish)
-    plant.SetFreeBodyPose(plant.GetMyContextFromRoot(context), body, X_set)
-    Simulator(diagram, context).AdvanceTo(1.0)
-    X_end = plant.EvalBodyPoseInWorld(plant.GetMyContextFromRoot(context), body)
-    state = station.GetOutputPort("world_state").Eval(station.GetMyContextFromRoot(context))
+    plant_context = plant.GetMyContextFromRoot(context)
+    plant.SetFreeBodyPose(plant_context, body, X_set)
+    Simulator(station, context).AdvanceTo(1.0)
+    X_end = plant.EvalBodyPoseInWorld(plant_context, body)
+    state = station.GetOutputPort("world_state").Eval(context)
     return X_set, X_end, in_rack(state, spec_task)
 
 

@@ -325,14 +325,18 @@ def rinse_sweep(kitchen, spec, X_WO: RigidTransform, phi0: float = 0.0,
     return at, length / SWEEP_SPEED / (1 - RAMP)
 
 
+def _along_wires(R_WO: RotationMatrix) -> bool:
+    """Whether the dish's x axis (a fork's length) is within 45 degrees of the rack's wires,
+    which run along y."""
+    return abs(R_WO.col(0)[1]) > math.cos(math.pi / 4)
+
+
 def rack_turn(spec, R_WO: RotationMatrix) -> RotationMatrix:
     """How a dish is turned to go into the rack: as it was on the counter, except a fork
-    lying along the wires (within 45 degrees of them), which is turned to lie across them,
-    its tines toward the wall. Along the wires a fork is narrower than their gap: on one it
-    rolls off onto its side, between two it lies on the tray, lower than a camera-built
-    model of the rack tells from its wires."""
-    along_wires = abs(R_WO.col(0)[1]) > math.cos(math.pi / 4)
-    if spec.kind != "fork" or not along_wires:
+    lying along the wires, which is turned to lie across them, its tines toward the wall.
+    Along the wires a fork is narrower than their gap: on one it rolls off onto its side,
+    and between two it lies on the tray, below the wires' tops."""
+    if spec.kind != "fork" or not _along_wires(R_WO):
         return R_WO
     x = R_WO.col(0)
     return RotationMatrix.MakeZRotation(-math.atan2(x[1], x[0])).multiply(R_WO)
@@ -346,7 +350,7 @@ def rack_rest(k, spec, R_WO: RotationMatrix, jitter: np.ndarray) -> np.ndarray:
     x, y = rx + jitter[0], ry + jitter[1]
     xs, half_wire = rack_wire_xs(k), RACK_WIRE_SIZE[0] / 2
     if spec.kind == "fork":  # its extent across the wires
-        half = fork_half_width(spec) if abs(R_WO.col(0)[1]) > math.cos(math.pi / 4) else spec.radius
+        half = fork_half_width(spec) if _along_wires(R_WO) else spec.radius
     else:
         half = base_radius(spec)
 
