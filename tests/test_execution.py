@@ -962,6 +962,32 @@ def test_the_support_is_the_top_of_the_parts_under_the_dish(tmp_path):
     assert support_top(parts[3:4], fork) is None
 
 
+def test_the_kitchen_is_decomposed_on_its_own_where_a_dish_is_set_down():
+    """A box round the end of each maintained contact of a held dish that ends on the
+    environment (the rack); none for the lever, which the hand pushes and lets go of in
+    the air, nor for a carry that ends in the air."""
+    from dishwash.manipulation.execution import SET_DOWN_MARGIN, set_down_boxes
+
+    def at(x, y, z):
+        return RigidTransform([x, y, z]).GetAsMatrix4().tolist()
+
+    prims = [
+        {"type": "maintain_contact", "object": "lever",
+         "parameters": {"X_WO_end": at(0.6, 0.0, 1.1), "contact_set_end": ["environment"]}},
+        {"type": "make_contact", "object": "fork",
+         "parameters": {"X_WO_end": at(0.2, -0.4, 0.9), "contact_set_end": ["environment"]}},
+        {"type": "maintain_contact", "object": "fork",
+         "parameters": {"X_WO_end": at(0.31, 0.51, 0.91), "contact_set_end": ["environment"]}},
+        {"type": "maintain_contact", "object": "cup",
+         "parameters": {"X_WO_end": at(0.3, 0.0, 1.0), "contact_set_end": []}},
+    ]
+    (lower, upper), = set_down_boxes(prims)
+    half, below, above = SET_DOWN_MARGIN
+    np.testing.assert_allclose(lower, [0.31 - half, 0.51 - half, 0.91 - below])
+    np.testing.assert_allclose(upper, [0.31 + half, 0.51 + half, 0.91 + above])
+    assert set_down_boxes([]) == []
+
+
 def test_a_join_with_the_object_in_the_hand_is_paced(box_scene):
     """The demonstration's 0.1 s between two configurations a jump apart (the first joint
     swung by 1.2 rad) would have RRT-Connect's join swing the held cube across at the arm's

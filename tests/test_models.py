@@ -175,6 +175,48 @@ def test_the_fine_parts_are_grown_and_the_rest_kept():
             np.testing.assert_array_equal(a.vertices, b.vertices)
 
 
+def test_a_support_box_keeps_the_racks_floor_under_its_rails():
+    """A drying rack (a tray with 5 cm rails round it) on a 1.5 m counter: decomposed with
+    the whole kitchen, a part hulls the rails with the tray and fills the room over its
+    floor where a dish is set down; with a box round it decomposed on its own at the support
+    settings, the floor stays the floor, the rails are still there, and the parts in the
+    box are not grown (cheaper settings than SUPPORT_PARTS, the same mechanism)."""
+    counter = trimesh.creation.box((1.5, 0.6, 0.04))
+    counter.apply_translation([0.0, 0.0, -0.02])
+    tray = trimesh.creation.box((0.3, 0.3, 0.012))
+    tray.apply_translation([0.4, 0.0, 0.006])
+    rails = []
+    for dx, dy, sx, sy in [(0.15, 0, 0.008, 0.3), (-0.15, 0, 0.008, 0.3),
+                           (0, 0.15, 0.3, 0.008), (0, -0.15, 0.3, 0.008)]:
+        rail = trimesh.creation.box((sx, sy, 0.05))
+        rail.apply_translation([0.4 + dx, dy, 0.012 + 0.025])
+        rails.append(rail)
+    # in triangles of some 5 cm at most, as a Poisson mesh's (a face is in a box by its centre)
+    scene = trimesh.util.concatenate([counter, tray, *rails]).subdivide_to_size(0.05)
+    coarse = Decomposition(threshold=0.1, max_parts=8, max_faces=2000, preprocess=30)
+    over_floor = np.array([0.42, 0.02, 0.03])  # 18 mm over the tray, inside the rails
+    assert _inside_any(convex_parts(scene, coarse), over_floor)
+    rack = [(np.array([0.2, -0.2, -0.1]), np.array([0.6, 0.2, 0.15]))]
+    support = Decomposition(threshold=0.1, max_parts=8, preprocess=20, mcts_iterations=5)
+    near = convex_parts_near(scene, [], coarse, support, grow=0.005, supports=rack,
+                             support=support)
+    assert not _inside_any(near, over_floor)
+    assert _inside_any(near, np.array([0.4, -0.15, 0.04]))  # a rail
+    assert _inside_any(near, np.array([-0.5, 0.0, -0.02]))  # the counter beyond the box
+    # a face counts in the first box that holds it: in a fixture box over the rack too,
+    # the same faces are the fixture's, and grown
+    both = convex_parts_near(scene, rack, coarse, support, grow=0.005, supports=rack,
+                             support=support)
+    assert len(both) == len(near)
+    grown_parts = 0
+    for a, b in zip(near, both, strict=True):
+        if a.vertices.shape != b.vertices.shape or not np.array_equal(a.vertices, b.vertices):
+            assert b.volume > a.volume and all(_inside_any([b], v) for v in a.vertices)
+            assert np.all(np.abs(a.vertices.mean(axis=0) - [0.4, 0.0, 0.025]) < 0.2)
+            grown_parts += 1
+    assert grown_parts >= 5  # the tray and the four rails at least
+
+
 def test_cut_out_removes_the_guessed_surface_where_an_object_was():
     plane = trimesh.creation.box((0.4, 0.4, 0.001)).subdivide().subdivide().subdivide()
     lever = np.array([[0.0, 0.0, 0.0]])

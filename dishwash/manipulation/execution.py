@@ -59,6 +59,9 @@ FINE_MARGIN = 0.1  # m round the fixtures where the kitchen is decomposed finely
 # Planned 3 mm clear of it, the hand passed 0.2 mm from the true faucet reaching for the lever
 # (and so did link 7 carrying bowl seed 5); grown by 5 mm, 2.5 mm at least on both.
 FIXTURE_GROWTH = 0.005
+# m round where a held dish is set down (half the box's width; below, above) where the kitchen
+# is decomposed on its own (`set_down_boxes`): the whole drying rack, its rails included
+SET_DOWN_MARGIN = (0.2, 0.1, 0.15)
 CLOSE_TIME = 1.2  # s for the fingers to close (or open) and settle
 GRASP_FORCE = 40.0  # N
 RETREAT = 0.08  # m back along the approach after letting go
@@ -251,6 +254,22 @@ def support_top(parts: tuple, points_W: np.ndarray, around: float = 0.03,
     if not len(z):
         return None
     return float(np.median(z[z > z.max() - layer]))
+
+
+def set_down_boxes(primitives: list[dict]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(lower, upper) round each place where a maintained contact of a held object ends on
+    the environment: its pose at the end is the demonstration's, the environment being its
+    reference in both scenes (`object_trajectory`). The fingers setting a dish down reach
+    into what it rests on there, as they do round its base when they pick it up."""
+    half, below, above = SET_DOWN_MARGIN
+    boxes = []
+    for prim in primitives:
+        params = prim["parameters"]
+        if (prim["type"] == "maintain_contact" and holds_object(prim["object"])
+                and "environment" in params.get("contact_set_end", [])):
+            c = matrix(params["X_WO_end"]).translation()
+            boxes.append((c - [half, half, below], c + [half, half, above]))
+    return boxes
 
 
 def holds_object(name: str) -> bool:
@@ -538,7 +557,8 @@ class PolicyExecutor(LeafSystem):
             files = build_meshes(cloud, self._work, PLANNING_PARTS, trim=TRIM,
                                  fine_boxes=boxes,
                                  keep_out=(fixture_points, FIXTURE_CLEARANCE),
-                                 fine_grow=FIXTURE_GROWTH)
+                                 fine_grow=FIXTURE_GROWTH,
+                                 support_boxes=set_down_boxes(self.primitives))
             p = replace(p, survey=(), environment=(MeshBody("environment", tuple(
                 str(f) for f in files.parts), RigidTransform(), "world"),))
             p = p.logged(t, f"environment model from {len(cloud.cloud)} points: "

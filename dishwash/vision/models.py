@@ -95,6 +95,13 @@ PLANNING_PARTS = Decomposition(threshold=0.03, max_parts=128, max_faces=6000, pr
 # Round the faucet (a box of some 45 cm, decomposed on its own): about 30 s.
 FIXTURE_PARTS = Decomposition(threshold=0.04, max_parts=48, max_faces=4000, preprocess=80,
                               resolution=2000, smooth=10)
+# Round where a held dish is set down (a box of some 40 cm: the drying rack), decomposed on
+# its own: in the whole kitchen's parts the rack's rails (5 cm over its tray) were hulled with
+# the tray into slabs that rose 3 cm over the wires on part of it, and the fingers setting a
+# fork down on the wires were 20 mm inside them at every grasp (fork seed 3, stop 30); on its
+# own, the rack's floor stays at its wires' height (11-15 s).
+SUPPORT_PARTS = Decomposition(threshold=0.08, max_parts=16, max_faces=2000, preprocess=50,
+                              resolution=1000, smooth=10)
 
 
 def decimate(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
@@ -219,21 +226,35 @@ def trim_unsupported(mesh: trimesh.Trimesh, cloud: Cloud, distance: float) -> tr
 
 
 def convex_parts_near(mesh: trimesh.Trimesh, boxes, settings: Decomposition,
-                      fine: Decomposition, grow: float = 0.0) -> list[trimesh.Trimesh]:
-    """CoACD on the faces inside the (lower, upper) `boxes` at the `fine` settings and on
-    the rest at `settings`. CoACD scales its mesh to a unit box, so its voxels and its
-    concavity allowance grow with the kitchen: decomposed on its own, a box round the faucet
-    keeps 1.4 cm gaps (its column, the lever beside it) that the whole kitchen's would fill.
-    The fine parts are then grown by `grow` (m; see `grown`)."""
+                      fine: Decomposition, grow: float = 0.0, supports=(),
+                      support: Decomposition = SUPPORT_PARTS) -> list[trimesh.Trimesh]:
+    """CoACD on the faces inside the (lower, upper) `boxes` at the `fine` settings, on
+    those inside each of the `supports` boxes (and not in `boxes`) at the `support`
+    settings, each box on its own, and on the rest at `settings`. CoACD scales its mesh to
+    a unit box, so its voxels and its concavity allowance grow with the kitchen: decomposed
+    on its own, a box round the faucet keeps 1.4 cm gaps (its column, the lever beside it)
+    that the whole kitchen's would fill. The fine parts are then grown by `grow` (m; see
+    `grown`); the supports' are not (the fingers reach into them)."""
     centres = mesh.triangles_center
-    inside = np.zeros(len(centres), bool)
-    for lower, upper in boxes:
-        inside |= np.all((centres >= lower) & (centres <= upper), axis=1)
+
+    def within(box_list, taken):
+        inside = np.zeros(len(centres), bool)
+        for lower, upper in box_list:
+            inside |= np.all((centres >= lower) & (centres <= upper), axis=1)
+        return inside & ~taken
+
+    taken = within(boxes, np.zeros(len(centres), bool))
+    groups = [(taken, fine, grow)]
+    for box in supports:
+        faces = within([box], taken)
+        groups.append((faces, support, 0.0))
+        taken = taken | faces
+    groups.append((~taken, settings, 0.0))
     parts = []
-    for faces, which in ((np.flatnonzero(inside), fine), (np.flatnonzero(~inside), settings)):
-        if len(faces) >= 4:
-            found = convex_parts(mesh.submesh([faces], append=True), which)
-            parts += [grown(part, grow) for part in found] if which is fine else found
+    for faces, which, distance in groups:
+        if faces.sum() >= 4:
+            found = convex_parts(mesh.submesh([np.flatnonzero(faces)], append=True), which)
+            parts += [grown(part, distance) for part in found]
     return parts
 
 
@@ -262,12 +283,13 @@ def cut_out(mesh: trimesh.Trimesh, points: np.ndarray, distance: float) -> trime
 def build_meshes(model: Model, out: Path,
                  environment_parts: Decomposition = ENVIRONMENT_PARTS,
                  trim: float = 0.0, fine_boxes=(), keep_out=None,
-                 fine_grow: float = 0.0) -> ModelFiles:
+                 fine_grow: float = 0.0, support_boxes=()) -> ModelFiles:
     """Poisson mesh, CoACD parts and the SDF of one model, written into `out`; for the
     environment, with `trim` > 0, the faces farther than that from its cloud removed
-    first, so are those within `keep_out` = (points, distance) of the points, and the
+    first, so are those within `keep_out` = (points, distance) of the points, the
     faces in `fine_boxes` ((lower, upper) corners) are decomposed finely on their own, their
-    parts grown by `fine_grow` (m)."""
+    parts grown by `fine_grow` (m), and those in each of the `support_boxes` on its own
+    (`convex_parts_near`)."""
     if model.static:
         mesh = poisson_mesh(model.cloud, depth=8, normal_radius=0.03,
                             camera_side=np.array([0.0, 0.0, 3.0]))
@@ -276,8 +298,9 @@ def build_meshes(model: Model, out: Path,
         if keep_out is not None:
             mesh = cut_out(mesh, *keep_out)
         parts = (convex_parts_near(mesh, fine_boxes, environment_parts, FIXTURE_PARTS,
-                                   fine_grow)
-                 if len(fine_boxes) else convex_parts(mesh, environment_parts))
+                                   fine_grow, supports=support_boxes)
+                 if len(fine_boxes) or len(support_boxes)
+                 else convex_parts(mesh, environment_parts))
         return write_model(model.name, mesh, parts, out, static=True)
     mesh = poisson_mesh(model.cloud, depth=7, normal_radius=0.01)
     return write_model(model.name, mesh, convex_parts(mesh, OBJECT_PARTS), out)
