@@ -34,7 +34,9 @@ from dishwash.manipulation.motion import (
     _fill_in,
     _follow_ik,
     _join_jumps,
+    _jumps,
     _Models,
+    _raised_joins,
     _reachable,
     _swing,
     in_water_turn,
@@ -986,6 +988,42 @@ def test_the_kitchen_is_decomposed_on_its_own_where_a_dish_is_set_down():
     np.testing.assert_allclose(lower, [0.31 - half, 0.51 - half, 0.91 - below])
     np.testing.assert_allclose(upper, [0.31 + half, 0.51 + half, 0.91 + above])
     assert set_down_boxes([]) == []
+
+
+def test_a_branch_change_moves_back_to_where_the_arm_is_clearest(tmp_path):
+    """A carry in the air past a post, whose last two configurations are on another branch
+    of the arm (the elbow elsewhere): the change moves back to the first step, where the
+    arm is farthest from the post, the later branch solved back to there (every
+    configuration still reaches its pose, clear of the post; the last is kept). Where a pose
+    before it is on a support (not in the air), the change stays."""
+    models = _Models(RigidTransform())
+    free = models.get((), (), 0.02)
+    lo, hi = np.array([0.5, 0.15, 0.2]), np.array([0.7, 0.3, 0.7])
+    trimesh.creation.box(hi - lo, trimesh.transformations.translation_matrix(
+        (lo + hi) / 2)).export(tmp_path / "post.obj")
+    model = models.get((MeshBody("post", (str(tmp_path / "post.obj"),)),), (), 0.02)
+    down = RotationMatrix.MakeXRotation(np.pi)
+    poses = [RigidTransform(down, [x, 0.0, 0.35]) for x in np.linspace(0.40, 0.50, 6)]
+    rng = np.random.default_rng(0)
+    q = [solve_ik(free, poses[0], Q_READY, rng=rng, min_distance=0.0).q]
+    for X in poses[1:4]:
+        q.append(solve_ik(free, X, q[-1], rng=rng, min_distance=0.0, starts=1).q)
+    elbow = Q_READY + np.array([-1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0])
+    last = solve_ik(free, poses[5], elbow, rng=rng, min_distance=0.0, starts=1).q
+    q += [solve_ik(free, poses[4], last, rng=rng, min_distance=0.0, starts=1).q, last]
+    assert [i for i in range(1, 6) if _jumps(q[i - 1], q[i])] == [4]
+    raised, reached = _raised_joins(models, model, poses, q, list(poses), [True] * 6,
+                                    np.random.default_rng(0))
+    assert [i for i in range(1, 6) if _jumps(raised[i - 1], raised[i])] == [1]
+    assert model.clearance(raised[0]) > model.clearance(q[3]) + 0.005
+    np.testing.assert_array_equal(raised[0], q[0])
+    np.testing.assert_array_equal(raised[-1], q[-1])
+    for qi, X, X_reached in zip(raised, poses, reached, strict=True):
+        assert model.config_free(qi) and X_reached is X
+        assert np.linalg.norm(model.X_WG(qi).translation() - X.translation()) < 0.005
+    kept, _ = _raised_joins(models, model, poses, q, list(poses),
+                            [True, True, False, True, True, True], np.random.default_rng(0))
+    assert [i for i in range(1, 6) if _jumps(kept[i - 1], kept[i])] == [4]
 
 
 def test_a_join_with_the_object_in_the_hand_is_paced(box_scene):

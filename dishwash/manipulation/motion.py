@@ -457,7 +457,42 @@ def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None,
         out.append(np.asarray(r.q[0]))
         reached.append(X if free_axis is None and not tilted else model.X_WG(out[-1]))
         previous = out[-1]
+    if air is not None:
+        out, reached = _raised_joins(models, model, poses, out, reached, air, rng, free_axis)
     return np.asarray(out), "", reached
+
+
+def _raised_joins(models: _Models, model, poses: list, q: list, reached: list, air, rng,
+                  free_axis=None) -> tuple[list, list]:
+    """Each branch change of a carried path, moved back to where the arm is farthest from
+    the kitchen: the later branch solved back along the poses in the air before it (each
+    seeded from the one after, clear of the kitchen, no jump), and the change put at the
+    pose where the nearer of its two configurations to the kitchen is farthest from it.
+    Solved forward, the arm changes branch where the seeded answer gives out, which for the
+    fork was as it came down onto the rack: RRT-Connect's join there swung it tilted 127
+    degrees past the rack's far rail and into it (fork seed 7, stop 30). Returns (q,
+    reached)."""
+    q, reached = list(q), list(reached)
+    j = len(q) - 1
+    while j >= 1:
+        if not (air[j] and _jumps(q[j - 1], q[j])):
+            j -= 1
+            continue
+        later = {j: q[j]}
+        i = j - 1
+        while i >= 1 and air[i] and air[i - 1]:
+            r = _solve_path(models, model, [poses[i]], later[i + 1], rng, starts=1,
+                            min_distance=0.0, free_axis=free_axis)
+            if not r.success or _jumps(later[i + 1], r.q[0]) or not model.config_free(r.q[0]):
+                break
+            later[i] = np.asarray(r.q[0])
+            i -= 1
+        k = max(later, key=lambda i: min(model.clearance(q[i - 1]), model.clearance(later[i])))
+        for i in range(k, j):
+            q[i] = later[i]
+            reached[i] = poses[i] if free_axis is None else model.X_WG(later[i])
+        j = k - 1
+    return q, reached
 
 
 def _plan_follow(request, proposals, models, rng) -> IkPlan:
