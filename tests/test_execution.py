@@ -332,17 +332,23 @@ def test_a_carried_step_whose_segment_collides_is_split(tmp_path):
     assert joined == (False, True)
 
 
+def _robot_and_box(tmp_path, name: str, lo, hi) -> tuple:
+    """Planning models (fingers 2 cm apart): the memo, the robot alone, and the robot with
+    one box (corners lo, hi) in the kitchen."""
+    models = _Models(RigidTransform())
+    lo, hi = np.asarray(lo), np.asarray(hi)
+    trimesh.creation.box(hi - lo, trimesh.transformations.translation_matrix(
+        (lo + hi) / 2)).export(tmp_path / f"{name}.obj")
+    body = MeshBody(name, (str(tmp_path / f"{name}.obj"),))
+    return models, models.get((), (), 0.02), models.get((body,), (), 0.02)
+
+
 def test_in_the_air_the_hand_tilts_clear_of_an_overhang(tmp_path):
     """A carry passes under an overhang (the spout) that one end of the hand meets at the
     poses themselves, 8 mm deep: in the air the hand tilts (at most AIR_TILT) and passes;
     in the water or on a support (not `air`) it keeps the poses and the carry fails. The
     reach's check of the carry's key poses tilts in the air likewise."""
-    models = _Models(RigidTransform())
-    free = models.get((), (), 0.02)
-    lo, hi = np.array([0.45, 0.09, 0.515]), np.array([0.65, 0.2, 0.6])
-    trimesh.creation.box(hi - lo, trimesh.transformations.translation_matrix(
-        (lo + hi) / 2)).export(tmp_path / "spout.obj")
-    model = models.get((MeshBody("spout", (str(tmp_path / "spout.obj"),)),), (), 0.02)
+    models, free, model = _robot_and_box(tmp_path, "spout", [0.45, 0.09, 0.515], [0.65, 0.2, 0.6])
     down = RotationMatrix.MakeXRotation(np.pi)
     poses = [RigidTransform(down, [x, 0.0, 0.35]) for x in (0.42, 0.45, 0.48)]
     rng = np.random.default_rng(0)
@@ -996,12 +1002,7 @@ def test_a_branch_change_moves_back_to_where_the_arm_is_clearest(tmp_path):
     arm is farthest from the post, the later branch solved back to there (every
     configuration still reaches its pose, clear of the post; the last is kept). Where a pose
     before it is on a support (not in the air), the change stays."""
-    models = _Models(RigidTransform())
-    free = models.get((), (), 0.02)
-    lo, hi = np.array([0.5, 0.15, 0.2]), np.array([0.7, 0.3, 0.7])
-    trimesh.creation.box(hi - lo, trimesh.transformations.translation_matrix(
-        (lo + hi) / 2)).export(tmp_path / "post.obj")
-    model = models.get((MeshBody("post", (str(tmp_path / "post.obj"),)),), (), 0.02)
+    models, free, model = _robot_and_box(tmp_path, "post", [0.5, 0.15, 0.2], [0.7, 0.3, 0.7])
     down = RotationMatrix.MakeXRotation(np.pi)
     poses = [RigidTransform(down, [x, 0.0, 0.35]) for x in np.linspace(0.40, 0.50, 6)]
     rng = np.random.default_rng(0)
