@@ -910,6 +910,10 @@ def test_a_failure_with_the_dish_in_the_hand_lets_go_before_backing_out(tmp_path
     hand.GetMutableData().set_value([0.0, 0.0])
     p = executor._fail(context, holding, 1.0, "grasp", "the hand closed on nothing")
     assert p.phase == "retreat" and p.request.kind == "move" and p.request.opening == 0.0
+    # closed on nothing by the end of a carry: the dish left the hand on the way
+    carried = executor._next(context, replace(holding, held=0.02), 5.0, Q_READY)
+    assert carried.failure.kind == "grasp" and "left the hand" in carried.failure.message
+    assert carried.phase == "retreat" and carried.request.opening == 0.0
     # with the hand open (it was reaching), straight back
     reaching = Progress(primitive=0, phase="reach", step=2, grasp=None)
     p = executor._fail(context, reaching, 1.0, "motion_planning", "no proposal reaches it")

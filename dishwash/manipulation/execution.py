@@ -621,6 +621,12 @@ class PolicyExecutor(LeafSystem):
                         prims[k + 1]["type"] == "break_contact" else k, phase="open")
             return self._next(context, p, t, q_end)
         if phase == "follow":
+            opening = float(self._hand.Eval(context)[0])
+            if p.held > 0.0 and opening < MIN_OPENING:
+                # the dish left the hand on the way (fork seeds 2 and 5, stop 30: it turned
+                # in the pinch and fell), and the fingers closed on nothing
+                return self._fail(context, p, t, "grasp", f"the {prims[k]['object']} left the "
+                                  f"hand during the carry (opening {opening * 1000:.1f} mm)")
             request = self._request(p, t, q_end, kind="hold", opening=self._release(p),
                                     force=GRASP_FORCE, min_duration=CLOSE_TIME,
                                     label=f"let go of the {prims[k]['object']}")
