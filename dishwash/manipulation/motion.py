@@ -287,10 +287,11 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
             dense, dry = _sliding(dense, X_WG, grasp.push), _dry(air, wet)
             q_carry, why, reached = _follow_ik(models, carry, dense, r.q[-1], rng,
                                                free_axis=axis, wet=wet, X_OG=X_OG,
-                                               air=dry)
+                                               air=dry, held=not grasp.push)
             if why and axis is not None and any(wet):  # as the follow falls back
                 q_carry, why, reached = _follow_ik(models, carry, dense, r.q[-1], rng,
-                                                   free_axis=axis, air=dry)
+                                                   free_axis=axis, air=dry,
+                                                   held=not grasp.push)
             if why:
                 reasons.append(f"carrying: {why}")
                 continue
@@ -414,7 +415,7 @@ def in_water_turn(X_WO: RigidTransform, psi: float) -> RigidTransform:
 
 def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None,
                free_axis=None, wet=None, X_OG: RigidTransform | None = None,
-               air=None) -> tuple:
+               air=None, held: bool = False) -> tuple:
     """IK along the dense tcp poses, each seeded from the last answer; where that fails or
     jumps, from `seeds[i]` if given (the reach's answer for the same pose), then a
     multi-start at that pose (the arm changes branch there, and the path planner joins the
@@ -425,8 +426,10 @@ def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None,
     freely, the bowl turns under the hand as the arm keeps still, and the stream stays on
     part of its wall (the bowl is symmetric, its dirt is not). Where a pose in the air
     (`air[i]`: on no support and not in the water) has no answer at all, the hand may tilt
-    up to AIR_TILT from it (`_tilted`, on the last answer's branch). Returns (q, reason,
-    the tcp poses reached)."""
+    up to AIR_TILT from it (`_tilted`, on the last answer's branch). For an object `held`
+    in the hand, each branch change in the air is then moved back to where the arm is
+    clearest (`_raised_joins`; not for a push: the finger stays on the lever). Returns (q,
+    reason, the tcp poses reached)."""
     out, reached, previous = [], [], np.asarray(q_start)
     psi = None
 
@@ -457,7 +460,7 @@ def _follow_ik(models: _Models, model, poses: list, q_start, rng, seeds=None,
         out.append(np.asarray(r.q[0]))
         reached.append(X if free_axis is None and not tilted else model.X_WG(out[-1]))
         previous = out[-1]
-    if air is not None:
+    if held and air is not None:
         out, reached = _raised_joins(models, model, poses, out, reached, air, rng, free_axis)
     return np.asarray(out), "", reached
 
@@ -530,7 +533,7 @@ def _plan_follow(request, proposals, models, rng) -> IkPlan:
                                   and len(q_checked) == len(poses)) else None
             q, why, reached = _follow_ik(models, model, poses, request.q_start, rng, seeds,
                                          axis, wet if keep_turn else None, X_OG,
-                                         _dry(air, wet))
+                                         _dry(air, wet), held=not grasp.push)
             if q is None and seeds is not None and not (in_water and keep_turn):
                 # The reach found this carry whole; solved again from other random starts it
                 # can fail (cup seed 9, stop 23: at dense pose 80 of 108, where the replay of
