@@ -592,6 +592,35 @@ def test_a_follow_whose_own_solve_fails_takes_the_configurations_the_reach_check
     assert failed.failure is not None and "unreachable at key pose 3" in failed.failure
 
 
+def test_a_push_whose_path_changes_the_arms_branch_is_refused(box_scene, monkeypatch):
+    """A push is not joined by RRT-Connect (the finger would leave the lever): a contact
+    whose push changes the arm's branch is refused, one whose push does not is taken."""
+    import dishwash.manipulation.motion as motion
+
+    root, cube, X_WO = box_scene
+    models = _Models(RigidTransform())
+    grasps = tuple(replace(g, push=True) for g in _cube_grasps(cube, X_WO)[:2])
+    poses = _lift_and_carry(X_WO)
+    table = MeshBody("table", (str(root / "table.obj"),))
+    request = PlanRequest(step=1, kind="reach", q_start=Q_READY, touching=("cube",),
+                          bodies=(table, MeshBody("cube", (str(root / "cube.obj"),), X_WO)),
+                          poses=poses, grasps=grasps, label="push")
+    proposals = propose(list(poses), "none", tilt=False)[:1]
+
+    def follow_ik(models, model, poses, q_start, rng, **kw):
+        q = np.repeat(np.asarray(q_start)[None], len(poses), axis=0)
+        q[len(q) // 2:, 0] += 0.0 if jump is None else jump
+        return q, "", list(poses)
+
+    monkeypatch.setattr(motion, "_follow_ik", follow_ik)
+    jump = 2 * MAX_JUMP
+    refused = plan_ik(request, proposals, models, np.random.default_rng(0))
+    assert refused.failure is not None and "the push changes the arm's branch" in refused.failure
+    jump = None
+    taken = plan_ik(request, proposals, models, np.random.default_rng(0))
+    assert taken.failure is None and taken.carry
+
+
 def test_a_carry_that_takes_the_held_object_through_the_kitchen_is_refused(box_scene,
                                                                              tmp_path):
     """Lifted and carried sideways over a block that only the cube's underside meets (the

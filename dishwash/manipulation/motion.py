@@ -295,6 +295,11 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
             if why:
                 reasons.append(f"carrying: {why}")
                 continue
+            if grasp.push and _branch_changes(np.vstack([r.q[-1], q_carry])):
+                # RRT-Connect would join it with the finger off the lever (fork seed 6,
+                # stop 30: the water never came on)
+                reasons.append("carrying: the push changes the arm's branch")
+                continue
             # With the object in the hand, filled in as the follow fills it in, the
             # carry must clear the kitchen too (fork seed 1, stop 18: the arm passed,
             # the fork's model did not; the follow refused it after the pinch).
