@@ -237,16 +237,16 @@ def convex_parts_near(mesh: trimesh.Trimesh, boxes, settings: Decomposition,
     `grown`); the supports' are not (the fingers reach into them)."""
     centres = mesh.triangles_center
 
-    def within(box_list, taken):
-        inside = np.zeros(len(centres), bool)
+    def inside(box_list) -> np.ndarray:
+        mask = np.zeros(len(centres), bool)
         for lower, upper in box_list:
-            inside |= np.all((centres >= lower) & (centres <= upper), axis=1)
-        return inside & ~taken
+            mask |= np.all((centres >= lower) & (centres <= upper), axis=1)
+        return mask
 
-    taken = within(boxes, np.zeros(len(centres), bool))
+    taken = inside(boxes)
     groups = [(taken, fine, grow)]
     for box in supports:
-        faces = within([box], taken)
+        faces = inside([box]) & ~taken
         groups.append((faces, support, 0.0))
         taken = taken | faces
     groups.append((~taken, settings, 0.0))
