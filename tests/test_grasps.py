@@ -348,7 +348,7 @@ def _noisy_fork_handle(seed: int = 0) -> trimesh.Trimesh:
 
 def test_a_flat_handle_is_pinched_from_its_support_across_its_width():
     """A fork lying on the counter (its model 2 cm thick at most above the support): the
-    fingers close level across the handle, approach from above, and their tips aim
+    fingers close level across the handle, approach straight from above, and their tips aim
     SUPPORT_PRESS under the counter, the pads' lowest spheres no higher than the handle."""
     from dishwash.manipulation.grasps import PAD_REACH, SUPPORT_PRESS, _finger_points
     mesh = _noisy_fork_handle()
@@ -364,9 +364,11 @@ def test_a_flat_handle_is_pinched_from_its_support_across_its_width():
     fingers = best.X_OG.multiply(_finger_points(best.opening).T).T
     assert fingers[:, 2].min() == pytest.approx(-SUPPORT_PRESS, abs=1e-9)
     assert (best.X_OG.translation() + PAD_REACH * R.col(2))[2] < 0.004
-    # the approach is tilted about the closing axis only, never beyond 25 degrees
-    assert all(g.X_OG.rotation().col(2)[2] < -np.cos(np.radians(25.01)) for g in grasps)
+    # straight from above, the wrist to either side (a tilted pinch lets the fork turn)
+    assert len(grasps) == 2
+    assert all(g.X_OG.rotation().col(2)[2] < -1 + 1e-9 for g in grasps)
     assert all(abs(g.X_OG.rotation().col(1)[2]) < 1e-9 for g in grasps)
+    assert grasps[0].X_OG.rotation().col(1) @ grasps[1].X_OG.rotation().col(1) < -0.999
 
 
 def test_a_dish_that_stands_tall_is_grasped_as_before_with_a_support():

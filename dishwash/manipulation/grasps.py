@@ -50,7 +50,6 @@ LOCAL_HULL = 0.03  # m round the contact: the part of an open mesh a pinch close
 # the pads met the fork's 4 mm handle at its top edge and squeezed it out in 2 of 3 pinches
 # planned in a lab trial (scripted in the station, README stop 18); at 9 mm all 3 lifted it.
 SUPPORT_PRESS = 0.009
-SUPPORT_APPROACH = np.cos(np.radians(25.0))  # such a pinch comes from within 25 deg of above
 PAD_REACH = 0.013  # m from the tcp along the approach to the pads' lowest spheres
 FLAT = 0.02  # m: a dish whose model stands less than this above its support is pinched so
 # per m of the lever the object's weight has about the line between the fingers, held as it
@@ -290,16 +289,22 @@ def weight_lever(r: np.ndarray, axis: np.ndarray, up: np.ndarray) -> float:
 
 
 def flat_pinches(mesh: trimesh.Trimesh, c: np.ndarray, up: np.ndarray, support: float,
-                 query: MeshQuery, tilts: int = 3) -> list[Grasp]:
+                 query: MeshQuery) -> list[Grasp]:
     """Pinches of a flat object at the surface point `c` (object frame; `up` the world's up
     in it, `support` the height along it of what the object lies on), with the fingertips
     resting on the support. Depth noise hides a 4 mm fork's edges (its reconstruction is a
     lens 2 cm thick), so the closing axis is not found antipodally but from the footprint:
     level, across the narrowest extent of the model within LOCAL_HULL of `c`, as wide as the
-    model is there. The approach comes from above, tilted up to SUPPORT_APPROACH about the
-    closing axis, the wrist to either side; the tcp is lowered until the fingertips are
-    SUPPORT_PRESS below the support, if the pads' lowest spheres are then no higher than
-    the object's top there. Best (most upright) first."""
+    model is there. The approach comes straight from above, the wrist to either side; the
+    tcp is lowered until the fingertips are SUPPORT_PRESS below the support, if the pads'
+    lowest spheres are then no higher than the object's top there.
+
+    Never tilted: tilted about the closing axis, the pads meet the 4 mm handle at one end
+    only and hold little torque about that line. Fork seeds 2 and 5 (stop 30), pinched 12
+    degrees from above, lost the fork in the carry, where every upright pinch held it.
+    Scripted in the station (README, stop 31), lifted and held 14 s: upright, the fork
+    turned 2 degrees in the fingers (7 mm off its centre line too); tilted 6 degrees, 8;
+    tilted 12, it fell as it was lifted, at 40 N and at 70 N."""
     near = mesh.vertices[np.linalg.norm(mesh.vertices - c, axis=1) < LOCAL_HULL]
     if len(near) < 4:
         return []
@@ -318,16 +323,14 @@ def flat_pinches(mesh: trimesh.Trimesh, c: np.ndarray, up: np.ndarray, support: 
     centre = centre2 + float(np.mean(along[(along > lo) & (along < hi)])) * axis + top * up
     fingers = _finger_points(approach_opening(width))
     out = []
-    side = np.cross(axis, up)
-    for sign, k in itertools.product((1.0, -1.0), range(-tilts + 1, tilts)):
-        tilt = np.arccos(SUPPORT_APPROACH) * k / max(1, tilts - 1)
-        a = -np.cos(tilt) * up + np.sin(tilt) * side
+    a = -up
+    for sign in (1.0, -1.0):
         y = sign * axis
         R = RotationMatrix(np.column_stack([np.cross(y, a), y, a]))
         # lowered until the fingers' lowest point is SUPPORT_PRESS under the support
         X = RigidTransform(R, centre)
         lowest = float(np.min(X.multiply(fingers.T).T @ up))
-        X_OG = RigidTransform(R, centre + (lowest - support + SUPPORT_PRESS) / np.cos(tilt) * a)
+        X_OG = RigidTransform(R, centre + (lowest - support + SUPPORT_PRESS) * a)
         pads = float((X_OG.translation() + PAD_REACH * a) @ up)
         if pads > top:
             continue
@@ -335,8 +338,8 @@ def flat_pinches(mesh: trimesh.Trimesh, c: np.ndarray, up: np.ndarray, support: 
                           for d in np.linspace(APPROACH / 6, APPROACH, 6)])
         if query.distance(path).min() < FINGER_CLEARANCE:
             continue
-        out.append(Grasp(X_OG, width, float(np.cos(tilt)), support=True))
-    return sorted(out, key=lambda g: -g.score)
+        out.append(Grasp(X_OG, width, 1.0, support=True))
+    return out
 
 
 def diverse(grasps: list[Grasp], angle: float = np.radians(25.0)) -> list[Grasp]:
