@@ -39,9 +39,11 @@ from dishwash.manipulation.motion import (
     _raised_joins,
     _reachable,
     _swing,
+    calmest_join,
     in_water_turn,
     plan_ik,
     plan_path,
+    sweep,
     upright_turn,
 )
 from dishwash.manipulation.perception import SceneObservation
@@ -1093,3 +1095,29 @@ def test_a_join_with_the_object_in_the_hand_is_paced(box_scene):
             step = np.linalg.norm(X[i + 1].translation() - X[i].translation())
             assert step / (t[i + 1] - t[i]) <= JOIN_SPEED * 1.0001
         assert t[-1] - t[k_b] == pytest.approx(0.1)  # after it, the demonstration's pace
+
+
+def test_a_join_takes_the_way_that_sweeps_the_hand_least(tmp_path):
+    """Round a wall (the straight edge meets it), the join is the RRT-Connect way, of
+    JOIN_TRIES, along which the hand strays least (`sweep`): no more than any of the ways
+    the same random stream gives one by one, and collision-free. Where the straight edge is
+    free it is taken at once."""
+    import dishwash.manipulation.motion as motion
+
+    models, free, model = _robot_and_box(tmp_path, "wall", [0.2, -0.01, 0.0], [0.8, 0.01, 0.55])
+    a, b = Q_READY + np.eye(7)[0] * -1.0, Q_READY + np.eye(7)[0]
+    assert not model.edge_free(a, b)
+    rng = np.random.default_rng(3)
+    ways = [motion.rrt_connect(model, a, b, rng=rng) for _ in range(motion.JOIN_TRIES)]
+    sweeps = [sweep(model, w) for w in ways]
+    assert max(sweeps) > min(sweeps) + 0.01  # the ways differ
+    calm = calmest_join(model, a, b, np.random.default_rng(3))
+    assert sweep(model, calm) == pytest.approx(min(sweeps))
+    assert model.path_free(calm, step=0.005)
+    np.testing.assert_array_equal(calm[0], a)
+    np.testing.assert_array_equal(calm[-1], b)
+    straight = calmest_join(free, a, Q_READY, np.random.default_rng(3))
+    direction = (Q_READY - a) / np.linalg.norm(Q_READY - a)
+    offsets = straight - a
+    np.testing.assert_allclose(offsets - np.outer(offsets @ direction, direction), 0,
+                               atol=1e-12)

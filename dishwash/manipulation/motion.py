@@ -73,6 +73,10 @@ AIR_TILT = 0.15
 # toward the rack within 0.5 s, and it fell from the hand into the sink.
 JOIN_SPEED = 0.15
 JOIN_TURN = 0.6
+# RRT-Connect paths planned for each such join, the one that sweeps the hand least taken
+# (`calmest_join`); the sweep counts this many m per radian the hand turns through
+JOIN_TRIES = 4
+SWEEP_TURN = 0.1
 
 
 @dataclass(frozen=True, eq=False)
@@ -804,7 +808,7 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
         a, b = np.asarray(plan.q[k - 1]), np.asarray(plan.q[k])
         if _jumps(a, b) or (plan.joined and plan.joined[k]):
             model = _join_model(held, stream, out, k)
-            link = rrt_connect(model, a, b, rng=rng)
+            link = calmest_join(model, a, b, rng)
             if link is None:
                 return None
             added_wet, _ = _between(wet, times, k, len(link) - 2)
@@ -824,6 +828,38 @@ def _join_jumps(request, plan: IkPlan, models: _Models, rng) -> IkPlan | None:
                     "of %d", ", ".join(joined), len(plan.q))
     return replace(plan, q=np.asarray(q), air=tuple(air), wet=tuple(q_wet),
                    times=tuple(q_times) if plan.times else (), joined=())
+
+
+def sweep(model, path, step: float = 0.05) -> float:
+    """How far the hand strays along a joint path: the tcp's travel (m) plus SWEEP_TURN m
+    per radian its orientation turns through, along the path sampled `step` rad apart."""
+    X = [model.X_WG(q) for q in densify(path, step)]
+    steps = list(zip(X[:-1], X[1:], strict=True))
+    travel = sum(np.linalg.norm(b.translation() - a.translation()) for a, b in steps)
+    turn = sum(AngleAxis(a.rotation().InvertAndCompose(b.rotation()).matrix()).angle()
+               for a, b in steps)
+    return float(travel + SWEEP_TURN * turn)
+
+
+def calmest_join(model, q_a, q_b, rng, tries: int = JOIN_TRIES) -> np.ndarray | None:
+    """Of `tries` RRT-Connect paths from q_a to q_b (one, where the straight edge is free),
+    the one that sweeps the hand least (`sweep`); None if none is found. A branch change
+    of the arm turns the wrist over, and RRT-Connect's first way with the dish in the hand
+    may swing it through anywhere the reconstruction leaves room: fork seeds 1 and 10 (stop
+    30) were carried up to 2.0 m and 1.5 m, tilted 169 and 128 degrees, on the way to the
+    rack; on seed 10 the fork slipped in the fingers and fell."""
+    straight = densify(np.vstack([q_a, q_b]), 0.1)  # as rrt_connect returns a free edge
+    best, best_sweep = None, np.inf
+    for _ in range(tries):
+        link = rrt_connect(model, q_a, q_b, rng=rng)
+        if link is None:
+            return best
+        if link.shape == straight.shape and np.allclose(link, straight):
+            return link  # the straight edge is free: nothing is calmer
+        if (s := sweep(model, link)) < best_sweep:
+            best, best_sweep = link, s
+    logger.info("follow: the calmest of %d joins sweeps %.2f", tries, best_sweep)
+    return best
 
 
 def _join_times(model, link, t_a: float, t_b: float, step: float = 0.05) -> np.ndarray:
