@@ -7,6 +7,8 @@ from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
+from dishwash.manipulation.grasps import grasps_at
+from dishwash.world.dishes import get_dish, profile_mesh
 from dishwash.world.fr3 import FINGER_JOINTS
 from dishwash.world.station import make_sim_station
 from dishwash.world.tasks import TaskMonitor, held_by_both_fingers, task_for
@@ -93,3 +95,52 @@ def test_the_fingers_move_together(grasp_run):
     *_, fingers = grasp_run
     assert fingers[:, 0].min() < 0.01  # closed on the 4 mm wall
     np.testing.assert_allclose(fingers[:, 0], fingers[:, 1], atol=1e-4)
+
+
+def test_the_forks_pinch_from_above_holds_it_lifted():
+    """The pinch `grasps_at` plans on the fork lying on the counter (its true mesh; the
+    counter its support), scripted in the station: closed on the handle where the
+    demonstrator held it, lifted 10 cm and held 5 s, the fork turns less than 3 degrees in
+    the fingers. (A pinch tilted 12 degrees about the closing line let it fall at the lift,
+    README stop 31.)"""
+    scenario = small(cameras=1, width=64, height=48, extra=(
+        ", noise: clean, dishes: [{name: fork, dish: orange_fork, xyz: [0.21, -0.458], "
+        "rpy_deg: [0, 0, 99.4]}]"))
+    builder = DiagramBuilder()
+    station = builder.AddNamedSystem("station", make_sim_station(scenario=scenario))
+    plant = station.plant()
+    X_WF = plant.GetDefaultFloatingBaseBodyPose(plant.GetBodyByName("fork"))
+    mesh = profile_mesh(get_dish("orange_fork")).subdivide_to_size(0.004)
+    grasps = grasps_at(mesh, [-0.045, 0.0, 0.004], X_WF, support=0.0)
+    assert grasps and all(g.support for g in grasps)
+    X_grasp = X_WF.multiply(grasps[0].X_OG)
+
+    def above(dz):
+        return RigidTransform(X_grasp.rotation(), X_grasp.translation() + [0, 0, dz])
+
+    q0 = np.asarray(scenario.q0)
+    q_pre = solve_tcp_ik(station, above(0.08), q0)
+    q_grasp = solve_tcp_ik(station, X_grasp, q_pre)
+    q_lift = solve_tcp_ik(station, above(LIFT), q_grasp)
+    times = [0, 3.0, 4.0, 6.0, 7.5, 9.5, 14.0]
+    add_joint_script(builder, station, times,
+                     [q0, q_pre, q_pre, q_grasp, q_grasp, q_lift, q_lift],
+                     [0, 6.2, 6.8, 14.0], [grasps[0].opening, grasps[0].opening, 0.0, 0.0],
+                     force=40.0)
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    simulator = Simulator(diagram, context)
+    plant_context = plant.GetMyContextFromRoot(context)
+    fork, tcp = plant.GetBodyByName("fork"), plant.GetFrameByName("tcp")
+
+    def in_hand():
+        return tcp.CalcPoseInWorld(plant_context).InvertAndCompose(
+            plant.EvalBodyPoseInWorld(plant_context, fork))
+
+    simulator.AdvanceTo(7.5)  # closed on the handle
+    held = in_hand()
+    simulator.AdvanceTo(14.0)
+    turned = held.rotation().InvertAndCompose(in_hand().rotation()).ToAngleAxis().angle()
+    assert plant.EvalBodyPoseInWorld(plant_context, fork).translation()[2] > \
+        X_WF.translation()[2] + LIFT - 0.02
+    assert np.degrees(turned) < 3.0
