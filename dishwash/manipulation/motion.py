@@ -843,11 +843,12 @@ def sweep(model, path, step: float = 0.05) -> float:
 
 def calmest_join(model, q_a, q_b, rng, tries: int = JOIN_TRIES) -> np.ndarray | None:
     """Of `tries` RRT-Connect paths from q_a to q_b (one, where the straight edge is free),
-    the one that sweeps the hand least (`sweep`); None if none is found. A branch change
-    of the arm turns the wrist over, and RRT-Connect's first way with the dish in the hand
-    may swing it through anywhere the reconstruction leaves room: fork seeds 1 and 10 (stop
-    30) were carried up to 2.0 m and 1.5 m, tilted 169 and 128 degrees, on the way to the
-    rack; on seed 10 the fork slipped in the fingers and fell."""
+    the one that sweeps the hand least (`sweep`); None if none is found. Where the straight
+    edge is blocked, RRT-Connect's ways round it differ, and the first need not be the
+    calmest (fork seed 4, stop 31: the calmest of four still swept 5.4). Where it is free it
+    is taken, however far it swings the hand: fork seeds 1 and 10's joins near the rack (stops
+    30 and 31), which carried the fork up to 2.0 m and 1.5 m tilted 172 and 130 degrees,
+    were straight edges (README, stop 31)."""
     straight = densify(np.vstack([q_a, q_b]), 0.1)  # as rrt_connect returns a free edge
     best, best_sweep = None, np.inf
     for _ in range(tries):
