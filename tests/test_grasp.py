@@ -19,6 +19,22 @@ from scripted import add_joint_script, rim_grasp, solve_tcp_ik
 LIFT = 0.10
 
 
+def _pinch_and_lift(builder, station, q0, X_grasp: RigidTransform, opening: float, times):
+    """Scripts the station's arm from q0 to 8 cm above the tcp pose X_grasp, down onto it,
+    and LIFT up again (the key configurations at `times`: q0, above twice, the grasp twice,
+    lifted twice), the hand open at `opening` until it closes between 6.2 and 6.8 s."""
+
+    def above(dz):
+        return RigidTransform(X_grasp.rotation(), X_grasp.translation() + [0, 0, dz])
+
+    q_pre = solve_tcp_ik(station, above(0.08), q0)
+    q_grasp = solve_tcp_ik(station, X_grasp, q_pre)
+    q_lift = solve_tcp_ik(station, above(LIFT), q_grasp)
+    add_joint_script(builder, station, times,
+                     [q0, q_pre, q_pre, q_grasp, q_grasp, q_lift, q_lift],
+                     [0, 6.2, 6.8, times[-1]], [opening, opening, 0.0, 0.0], force=40.0)
+
+
 @pytest.fixture(scope="module")
 def grasp_run():
     scenario = small(cameras=1, width=64, height=48)
@@ -27,18 +43,8 @@ def grasp_run():
     plant = station.plant()
     X_WB = plant.GetDefaultFloatingBaseBodyPose(plant.GetBodyByName("bowl"))
     X_grasp = rim_grasp(X_WB, station.dishes["bowl"], station.kitchen.robot_base)
-
-    def above(dz):
-        return RigidTransform(X_grasp.rotation(), X_grasp.translation() + [0, 0, dz])
-
-    q0 = np.asarray(scenario.q0)
-    q_pre = solve_tcp_ik(station, above(0.08), q0)
-    q_grasp = solve_tcp_ik(station, X_grasp, q_pre)
-    q_lift = solve_tcp_ik(station, above(LIFT), q_grasp)
-    times = [0, 3.0, 4.0, 6.0, 7.0, 9.0, 12.0]
-    add_joint_script(builder, station, times,
-                     [q0, q_pre, q_pre, q_grasp, q_grasp, q_lift, q_lift],
-                     [0, 6.2, 6.8, 12.0], [0.08, 0.08, 0.0, 0.0], force=40.0)
+    _pinch_and_lift(builder, station, np.asarray(scenario.q0), X_grasp, 0.08,
+                    [0, 3.0, 4.0, 6.0, 7.0, 9.0, 12.0])
     monitor = builder.AddNamedSystem("tasks", TaskMonitor(task_for(station)))
     builder.Connect(station.GetOutputPort("world_state"), monitor.GetInputPort("world_state"))
     diagram = builder.Build()
@@ -113,20 +119,9 @@ def test_the_forks_pinch_from_above_holds_it_lifted():
     mesh = profile_mesh(get_dish("orange_fork")).subdivide_to_size(0.004)
     grasps = grasps_at(mesh, [-0.045, 0.0, 0.004], X_WF, support=0.0)
     assert grasps and all(g.support for g in grasps)
-    X_grasp = X_WF.multiply(grasps[0].X_OG)
-
-    def above(dz):
-        return RigidTransform(X_grasp.rotation(), X_grasp.translation() + [0, 0, dz])
-
-    q0 = np.asarray(scenario.q0)
-    q_pre = solve_tcp_ik(station, above(0.08), q0)
-    q_grasp = solve_tcp_ik(station, X_grasp, q_pre)
-    q_lift = solve_tcp_ik(station, above(LIFT), q_grasp)
-    times = [0, 3.0, 4.0, 6.0, 7.5, 9.5, 14.0]
-    add_joint_script(builder, station, times,
-                     [q0, q_pre, q_pre, q_grasp, q_grasp, q_lift, q_lift],
-                     [0, 6.2, 6.8, 14.0], [grasps[0].opening, grasps[0].opening, 0.0, 0.0],
-                     force=40.0)
+    _pinch_and_lift(builder, station, np.asarray(scenario.q0),
+                    X_WF.multiply(grasps[0].X_OG), grasps[0].opening,
+                    [0, 3.0, 4.0, 6.0, 7.5, 9.5, 14.0])
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
     simulator = Simulator(diagram, context)
