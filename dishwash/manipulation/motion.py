@@ -849,10 +849,11 @@ def calmest_join(model, q_a, q_b, rng, tries: int = JOIN_TRIES) -> np.ndarray | 
     is taken, however far it swings the hand: fork seeds 1 and 10's joins near the rack (stops
     30 and 31), which carried the fork up to 2.0 m and 1.5 m tilted 172 and 130 degrees,
     were straight edges (README, stop 31)."""
-    straight = densify(np.vstack([q_a, q_b]), 0.1)  # as rrt_connect returns a free edge
+    segment = 0.1  # rad between the waypoints rrt_connect returns (its default)
+    straight = densify(np.vstack([q_a, q_b]), segment)  # a free edge, as rrt_connect gives it
     best, best_sweep = None, np.inf
     for _ in range(tries):
-        link = rrt_connect(model, q_a, q_b, rng=rng)
+        link = rrt_connect(model, q_a, q_b, rng=rng, max_segment=segment)
         if link is None:
             return best
         if link.shape == straight.shape and np.allclose(link, straight):
