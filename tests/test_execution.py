@@ -1097,6 +1097,38 @@ def test_a_join_with_the_object_in_the_hand_is_paced(box_scene):
         assert t[-1] - t[k_b] == pytest.approx(0.1)  # after it, the demonstration's pace
 
 
+def test_a_join_keeps_the_held_object_further_from_the_kitchen_where_it_can(tmp_path):
+    """Round a wall, with a box in the hand: the join keeps the box HELD_JOIN_MARGIN more from
+    the wall (free in the model with its padding raised so), where the way planned at the
+    model's own padding passes within 1 cm; where no way keeps the margin (one of 0.5 m),
+    the join is still found, at the model's own padding."""
+    import dishwash.manipulation.motion as motion
+
+    models, _, _ = _robot_and_box(tmp_path, "wall", [0.2, -0.01, 0.0], [0.8, 0.01, 0.55])
+    trimesh.creation.box([0.04, 0.04, 0.15], trimesh.transformations.translation_matrix(
+        [0.0, 0.0, 0.075])).export(tmp_path / "tray.obj")
+    tray = MeshBody("tray", (str(tmp_path / "tray.obj"),), RigidTransform(), "hand")
+    wall = MeshBody("wall", (str(tmp_path / "wall.obj"),))
+    model = models.get((wall, tray), (), 0.02)
+    a, b = Q_READY + np.eye(7)[0] * -1.0, Q_READY + np.eye(7)[0]
+    assert not model.edge_free(a, b)
+
+    def held_free(path, margin: float) -> bool:
+        with model.margin(0.0, held=margin):
+            return model.path_free(path, step=0.005)
+
+    kept = calmest_join(model, a, b, np.random.default_rng(3), tries=2)
+    assert held_free(kept, motion.HELD_JOIN_MARGIN)
+    near = calmest_join(model, a, b, np.random.default_rng(3), tries=2, held_margin=0.0)
+    assert model.path_free(near, step=0.005) and not held_free(near, 0.01)
+    fallback = calmest_join(model, a, b, np.random.default_rng(3), tries=2, held_margin=0.5)
+    assert fallback is not None and model.path_free(fallback, step=0.005)
+    assert not held_free(fallback, 0.5)
+    for path in (kept, fallback):
+        np.testing.assert_array_equal(path[0], a)
+        np.testing.assert_array_equal(path[-1], b)
+
+
 def test_a_join_takes_the_way_that_sweeps_the_hand_least(tmp_path):
     """Round a wall (the straight edge meets it), the join is the RRT-Connect way, of
     JOIN_TRIES, along which the hand strays least (`sweep`): no more than any of the ways

@@ -162,6 +162,33 @@ def test_held_object_is_carried(parts_dir, free_model):
     assert not build_planning_model(X_WBase=BASE, bodies=[stream, held]).config_free(Q_READY)
 
 
+def test_a_held_margin_pads_only_the_held_object_against_the_kitchen(parts_dir, free_model):
+    """`margin(0, held=m)` raises the held box's padding to the kitchen by m and nothing
+    else: the box's end 2 cm from a block is in collision at a held margin of 3 cm, free at
+    1 cm; the robot alone at the same spot, and a block only the held object keeps clear of
+    (the running stream), are not padded more; the paddings are restored after."""
+    held = MeshBody("tray", (box_part(parts_dir, "tray", [-0.025, -0.047, -0.02],
+                                      [0.025, 0.047, 0.28]),), RigidTransform(), "hand")
+    # square to the tcp's frame, its face 2 cm past the box's end
+    block = MeshBody("block", (box_part(parts_dir, "block", [-0.06, -0.06, 0.30],
+                                        [0.06, 0.06, 0.42]),), free_model.X_WG(Q_READY))
+    carrying = build_planning_model(X_WBase=BASE, bodies=[block, held])
+    robot_only = build_planning_model(X_WBase=BASE, bodies=[block])
+    stream = build_planning_model(X_WBase=BASE, bodies=[replace(block, held_only=True), held])
+    for model in (carrying, robot_only, stream):
+        assert model.config_free(Q_READY)
+    with carrying.margin(0.0, held=0.01):
+        assert carrying.config_free(Q_READY)
+    with carrying.margin(0.0, held=0.03):
+        assert not carrying.config_free(Q_READY)
+        with carrying.margin(0.0):  # inside another block, the model's own
+            assert carrying.config_free(Q_READY)
+    assert carrying.config_free(Q_READY)  # restored
+    for model in (robot_only, stream):
+        with model.margin(0.0, held=0.03):
+            assert model.config_free(Q_READY)
+
+
 def test_fingers_may_rest_on_a_counter_with_their_own_padding(parts_dir, free_model):
     """The fingertips 5 mm into a counter (a pinch of a flat fork from it): the model with
     the fingers' padding at -12 mm lets them be; the hand above is still padded as usual,

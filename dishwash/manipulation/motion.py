@@ -77,6 +77,8 @@ JOIN_TURN = 0.6
 # (`calmest_join`); the sweep counts this many m per radian the hand turns through
 JOIN_TRIES = 4
 SWEEP_TURN = 0.1
+# m more that a join keeps the held object from the kitchen where it can (`calmest_join`)
+HELD_JOIN_MARGIN = 0.03
 
 
 @dataclass(frozen=True, eq=False)
@@ -841,27 +843,39 @@ def sweep(model, path, step: float = 0.05) -> float:
     return float(travel + SWEEP_TURN * turn)
 
 
-def calmest_join(model, q_a, q_b, rng, tries: int = JOIN_TRIES) -> np.ndarray | None:
+def calmest_join(model, q_a, q_b, rng, tries: int = JOIN_TRIES,
+                 held_margin: float = HELD_JOIN_MARGIN) -> np.ndarray | None:
     """Of `tries` RRT-Connect paths from q_a to q_b (one, where the straight edge is free),
-    the one that sweeps the hand least (`sweep`); None if none is found. Where the straight
-    edge is blocked, RRT-Connect's ways round it differ, and the first need not be the
-    calmest (fork seed 4, stop 31: the calmest of four still swept 5.4). Where it is free it
-    is taken, however far it swings the hand: fork seeds 1 and 10's joins near the rack (stops
-    30 and 31), which carried the fork up to 2.0 m and 1.5 m tilted 172 and 130 degrees,
-    were straight edges (README, stop 31)."""
+    the one that sweeps the hand least (`sweep`), planned with the held object's padding to
+    the kitchen raised by `held_margin`; where no path keeps that, planned at the model's own
+    padding; None if none is found. The held object's model is what the cameras saw of it,
+    and a thin part may be missing: the fork's lacks its tines (4.5 cm of its 19), and joins
+    clear of the sink in that model took the real tines into its rim (fork seeds 3, 6 and 7,
+    stop 31). Where the straight edge is blocked, RRT-Connect's ways round it differ, and the
+    first need not be the calmest (fork seed 4, stop 31: the calmest of four still swept
+    5.4). Where it is free it is taken, however far it swings the hand: fork seeds 1 and 10's
+    joins near the rack (stops 30 and 31), which carried the fork up to 2.0 m and 1.5 m
+    tilted 172 and 130 degrees, were straight edges (README, stop 31)."""
     segment = 0.1  # rad between the waypoints rrt_connect returns (its default)
     straight = densify(np.vstack([q_a, q_b]), segment)  # a free edge, as rrt_connect gives it
-    best, best_sweep = None, np.inf
-    for _ in range(tries):
-        link = rrt_connect(model, q_a, q_b, rng=rng, max_segment=segment)
-        if link is None:
+    for held in dict.fromkeys((held_margin, 0.0)):
+        best, best_sweep = None, np.inf
+        for _ in range(tries):
+            link = rrt_connect(model, q_a, q_b, rng=rng, max_segment=segment,
+                               held_margin=held)
+            if link is None:
+                break
+            if link.shape == straight.shape and np.allclose(link, straight):
+                return link  # the straight edge is free: nothing is calmer
+            if (s := sweep(model, link)) < best_sweep:
+                best, best_sweep = link, s
+        if best is not None:
+            logger.info("follow: the calmest of %d joins, the held object padded %.0f mm "
+                        "more, sweeps %.2f", tries, 1e3 * held, best_sweep)
             return best
-        if link.shape == straight.shape and np.allclose(link, straight):
-            return link  # the straight edge is free: nothing is calmer
-        if (s := sweep(model, link)) < best_sweep:
-            best, best_sweep = link, s
-    logger.info("follow: the calmest of %d joins sweeps %.2f", tries, best_sweep)
-    return best
+        logger.info("follow: no join keeps the held object %.0f mm further from the kitchen",
+                    1e3 * held)
+    return None
 
 
 def _join_times(model, link, t_a: float, t_b: float, step: float = 0.05) -> np.ndarray:

@@ -396,7 +396,7 @@ def _connect(model: PlanningModel, tree: _Tree, q_target: np.ndarray, step: floa
 def rrt_connect(model: PlanningModel, q_start, q_goal, *, rng: np.random.Generator,
                 max_iterations: int = 3000, step: float = 0.1, shortcut_iterations: int = 100,
                 max_segment: float = 0.1, margin: float = PLANNING_MARGIN,
-                check_step: float = CHECK_STEP) -> np.ndarray | None:
+                check_step: float = CHECK_STEP, held_margin: float = 0.0) -> np.ndarray | None:
     """A collision-free joint path (M, 7) from q_start to q_goal, or None.
 
     Tries the straight edge first. Otherwise RRT-Connect: a tree from each end; each
@@ -413,25 +413,28 @@ def rrt_connect(model: PlanningModel, q_start, q_goal, *, rng: np.random.Generat
     dropped and the search goes on), the shortcut path at the end (should an edge fail, the
     shortcutting is redone checking each shortcut so). All of it runs with the paddings raised by
     `margin` (m), which covers the dip in distance between check_step samples, so the path is
-    free at the model's padding at any resolution (`path_free`). An end that is free only
-    without the margin (IK answers are clear of it) is left by edges checked at the model's
-    padding.
+    free at the model's padding at any resolution (`path_free`); a held object's padding to
+    the kitchen is raised by `held_margin` (m) more (`PlanningModel.margin`). An end that is
+    free only without the margins (IK answers are clear of them) is left by edges checked at
+    the model's padding.
 
     None (logged) when q_start or q_goal is in collision, or no path was found in
     `max_iterations` iterations (an enclosed goal, or a narrow passage).
     """
     q_start = _arm_vector(q_start, "rrt_connect: q_start")
     q_goal = _arm_vector(q_goal, "rrt_connect: q_goal")
-    if min(step, max_segment, check_step) <= 0 or max_iterations < 0 or margin < 0:
+    if (min(step, max_segment, check_step) <= 0 or max_iterations < 0
+            or min(margin, held_margin) < 0):
         raise ValueError("rrt_connect: step, max_segment and check_step must be positive, "
-                         f"max_iterations and margin >= 0; got {step}, {max_segment}, "
-                         f"{check_step}, {max_iterations}, {margin}")
+                         "max_iterations, margin and held_margin >= 0; got "
+                         f"{step}, {max_segment}, {check_step}, {max_iterations}, {margin}, "
+                         f"{held_margin}")
     for name, q in (("start", q_start), ("goal", q_goal)):
         if not model.config_free(q):
             logger.info("rrt_connect: the %s configuration is in collision", name)
             return None
     started = time.perf_counter()
-    with model.margin(margin):
+    with model.margin(margin, held=held_margin):
         relaxed = [not model.config_free(q) for q in (q_start, q_goal)]
         if _edge_free(model, q_start, q_goal, any(relaxed), check_step):
             return densify(np.vstack([q_start, q_goal]), max_segment)

@@ -77,14 +77,16 @@ class PlanningModel:
     `environment` (model instances; a held object belongs to `hand`); `tcp` (the hand's tcp
     frame); `lower`, `upper` (arm joint limits, rad); `arm_indices`, `finger_indices` (in the
     plant's q); `opening` (m); `padding` (m, robot-environment); `body_names` (MeshBody names
-    by parent); `reach_origin` (fr3_joint1's origin in W) and `reach` (an upper bound on the
+    by parent); `held_only` (the world MeshBodies only a held object is checked against);
+    `reach_origin` (fr3_joint1's origin in W) and `reach` (an upper bound on the
     distance from there to the tcp, m).
     """
 
     def __init__(self, diagram: RobotDiagram, checker: SceneGraphCollisionChecker,
                  fr3: ModelInstanceIndex, hand: ModelInstanceIndex,
                  environment: ModelInstanceIndex, opening: float, padding: float,
-                 body_names: dict[str, tuple[str, ...]], finger_padding: float | None = None):
+                 body_names: dict[str, tuple[str, ...]], finger_padding: float | None = None,
+                 held_only: tuple[str, ...] = ()):
         self.diagram = diagram
         self.plant: MultibodyPlant = diagram.plant()
         self.scene_graph = diagram.scene_graph()
@@ -93,6 +95,7 @@ class PlanningModel:
         self.opening, self.padding = float(opening), float(padding)
         self.body_names = body_names
         self.finger_padding = finger_padding
+        self.held_only = tuple(held_only)
         plant = self.plant
         self.tcp = plant.GetFrameByName("tcp", hand)
         arm = [plant.GetJointByName(n, fr3) for n in FR3_JOINTS]
@@ -175,14 +178,22 @@ class PlanningModel:
         raise ValueError(f"no MeshBody named {name!r}; bodies: {self.body_names}")
 
     @contextmanager
-    def margin(self, margin: float):
+    def margin(self, margin: float, held: float = 0.0):
         """Within the block, the checker's robot-environment and robot-robot paddings are
-        the model's plus `margin` (m) (0: the model's own, also inside another block); the
-        previous paddings are restored on exit."""
+        the model's plus `margin` (m) (0: the model's own, also inside another block), and
+        a held object's padding to the world bodies (but those `held_only`) is raised by
+        `held` (m) more; the previous paddings are restored on exit."""
         saved = np.array(self.checker.GetPaddingMatrix(), copy=True)
         self.checker.SetPaddingAllRobotEnvironmentPairs(self.padding + margin)
         self.checker.SetPaddingAllRobotRobotPairs(SELF_PADDING + margin)
         self._set_finger_padding(margin)
+        if held:
+            world = [self.body(n) for n in self.body_names.get("world", ())
+                     if n not in self.held_only]
+            for name in self.body_names.get("hand", ()):
+                for body in world:
+                    self.checker.SetPaddingBetween(self.body(name), body,
+                                                   self.padding + margin + held)
         try:
             yield self
         finally:
@@ -325,7 +336,7 @@ def build_planning_model(*, X_WBase: RigidTransform, bodies: Sequence[MeshBody],
         env_collision_padding=padding, self_collision_padding=SELF_PADDING)
     names = {k: tuple(r.name() for r in v) for k, v in added.items()}
     model = PlanningModel(diagram, checker, fr3, hand, environment, opening, padding, names,
-                          finger_padding)
+                          finger_padding, tuple(sorted(held_only)))
     model._set_finger_padding()
     parts = sum(len(b.parts) for b in bodies)
     logger.info("planning model: %d bodies, %d convex parts, built in %.0f ms",
