@@ -77,8 +77,11 @@ JOIN_TURN = 0.6
 # (`calmest_join`); the sweep counts this many m per radian the hand turns through
 JOIN_TRIES = 4
 SWEEP_TURN = 0.1
-# m more that a join keeps the held object from the kitchen where it can (`calmest_join`)
-HELD_JOIN_MARGIN = 0.03
+# m more that a join keeps the held object from the kitchen where it can (`calmest_join`):
+# more than the fork's model lacks (its tines, 3.5-4.5 cm); fork seeds 3, 6 and 7's joins
+# after the shake, planned again at 3 cm, kept the model 35 mm off the kitchen and the
+# true fork -4 to 7 mm; at 6 cm, 65 mm and 21-35 mm (README, stop 32)
+HELD_JOIN_MARGIN = 0.06
 
 
 @dataclass(frozen=True, eq=False)
@@ -849,13 +852,14 @@ def calmest_join(model, q_a, q_b, rng, tries: int = JOIN_TRIES,
     the one that sweeps the hand least (`sweep`), planned with the held object's padding to
     the kitchen raised by `held_margin`; where no path keeps that, planned at the model's own
     padding; None if none is found. The held object's model is what the cameras saw of it,
-    and a thin part may be missing: the fork's lacks its tines (4.5 cm of its 19), and joins
-    clear of the sink in that model took the real tines into its rim (fork seeds 3, 6 and 7,
-    stop 31). Where the straight edge is blocked, RRT-Connect's ways round it differ, and the
-    first need not be the calmest (fork seed 4, stop 31: the calmest of four still swept
-    5.4). Where it is free it is taken, however far it swings the hand: fork seeds 1 and 10's
-    joins near the rack (stops 30 and 31), which carried the fork up to 2.0 m and 1.5 m
-    tilted 172 and 130 degrees, were straight edges (README, stop 31)."""
+    and a thin part may be missing: the fork's lacks most of its tines (14.5 cm of its 19 at
+    320 x 240), and its joins after the shake, clear of the sink's rim by 35 mm in that
+    model, took the real tines into it (fork seeds 3, 6 and 7, stops 31 and 32). Where the
+    straight edge is blocked, RRT-Connect's ways round it differ, and the first need not be
+    the calmest (fork seed 4, stop 31: the calmest of four still swept 5.4). Where it is free
+    it is taken, however far it swings the hand: fork seeds 1 and 10's joins near the rack
+    (stops 30 and 31), which carried the fork up to 2.0 m and 1.5 m tilted 172 and 130
+    degrees, were straight edges (README, stop 31)."""
     segment = 0.1  # rad between the waypoints rrt_connect returns (its default)
     straight = densify(np.vstack([q_a, q_b]), segment)  # a free edge, as rrt_connect gives it
     for held in dict.fromkeys((held_margin, 0.0)):
