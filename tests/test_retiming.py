@@ -245,6 +245,56 @@ def test_a_smoothstep_in_time_when_every_grid_fails(monkeypatch):
                                path.value(path.end_time()).ravel(), atol=1e-9)
 
 
+class _FailsAt:
+    """Stands in for Toppra: Drake's own, except that it finds no solution for a path whose
+    span of s holds `spot`."""
+
+    CalcGridPoints = staticmethod(Toppra.CalcGridPoints)
+    spot = 0.0
+
+    def __init__(self, path, plant, gridpoints):
+        self._fails = path.start_time() <= self.spot <= path.end_time()
+        self._toppra = Toppra(path, plant, gridpoints)
+
+    def AddJointVelocityLimit(self, lower, upper):
+        self._toppra.AddJointVelocityLimit(lower, upper)
+
+    def AddJointAccelerationLimit(self, lower, upper):
+        self._toppra.AddJointAccelerationLimit(lower, upper)
+
+    def SolvePathParameterization(self):
+        return None if self._fails else self._toppra.SolvePathParameterization()
+
+
+def test_one_spot_without_a_solution_slows_only_the_part_around_it(monkeypatch):
+    """Fork seed 9 (stop 32): Toppra found no solution on any grid at one spot near the end of
+    a 1630-knot carry, and the smoothstep over the whole of it, slowed by that spot, had moved
+    the fork 2 mm in 100 s. The path is halved around the spot instead: Toppra retimes each
+    half it can, from rest to rest, and the smoothstep takes only the small part left."""
+    waypoints = random_waypoints(3, n=40, inner=0.5)
+    # a sharp bend at waypoint 34: a 6 mm step back across the 0.1 rad ones around it
+    waypoints[34] = waypoints[33] - 0.006 * np.sign(waypoints[35] - waypoints[33])
+    path = path_through(waypoints)
+    breaks = path.get_segment_times()
+    _FailsAt.spot = 0.5 * (breaks[33] + breaks[34])
+    monkeypatch.setattr(retiming, "Toppra", _FailsAt)
+    split = retime(path, velocity_limits=V, acceleration_limits=A)
+    assert split.grid == "smoothstep"
+    assert_within_limits(split)
+    np.testing.assert_allclose(split.trajectory.value(0.0).ravel(), waypoints[0], atol=1e-9)
+    np.testing.assert_allclose(split.trajectory.value(split.duration).ravel(), waypoints[-1],
+                               atol=1e-9)
+    with pytest.raises(RetimingError, match="nor of 1 of its parts halved 5 times"):
+        retime(path, velocity_limits=V, acceleration_limits=A, smooth_fallback=False)
+    whole = retime(path, velocity_limits=V, acceleration_limits=A, split_depth=0)
+    monkeypatch.setattr(retiming, "Toppra", Toppra)
+    optimal = retime(path, velocity_limits=V, acceleration_limits=A)
+    assert optimal.grid == "default"
+    # stopping at each halving costs little (33 s here, the optimum 34 s: its check slows it);
+    # the smoothstep over the whole path, slowed by the bend, 79 s
+    assert split.duration < 1.5 * optimal.duration < whole.duration
+
+
 def test_a_kink_on_a_default_grid_point_is_one_grid_point():
     """Three evenly spaced waypoints on a line (a smoothed carry gave them): the middle
     break is on Toppra's default grid and comes back from the kinks an ulp off. Two grid

@@ -45,6 +45,10 @@ logger = logging.getLogger(__name__)
 
 #: Uniform grids tried, in order, when Toppra finds no solution on its own default grid.
 UNIFORM_GRIDS = (100, 200, 400)
+#: How many times a piece that Toppra finds no solution for on any grid is halved (see
+#: `retime`): fork seed 9 (stop 32) failed at one spot near the end of a 1630-knot carry,
+#: and the smoothstep over the whole of it, slowed by that spot, had moved 2 mm in 100 s.
+SPLIT_DEPTH = 5
 #: The fraction of the limits Toppra plans to.
 MARGIN = 0.95
 TRACKING_ERROR = 0.02  # rad a joint may lag its command (see tracking_acceleration_limits)
@@ -70,8 +74,10 @@ class RetimingError(ValueError):
 
 @dataclass(frozen=True)
 class Retimed:
-    """A retimed path. `trajectory` is q(t) over [0, duration]; `grid` names the Toppra grid
-    that solved it ("default", "uniform-<n>", or "none" for a path that does not move);
+    """A retimed path. `trajectory` is q(t) over [0, duration]; `grid` names the last resort
+    it took: the Toppra grid that solved it ("default", "uniform-<n>"), "split" (Toppra on its
+    parts, see `retime`), "smoothstep" (a part Toppra found no solution for), or "none" for a
+    path that does not move;
     `optimal_duration` is the fastest duration within the limits (duration is longer only when
     min_duration asked for it)."""
 
@@ -220,7 +226,8 @@ def supported_intervals(air, waypoints, trajectory: Trajectory,
 def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
            min_duration: float = 0.0, margin: float = MARGIN,
            uniform_grids: tuple[int, ...] = UNIFORM_GRIDS,
-           smooth_fallback: bool = True, paced: bool = False) -> Retimed:
+           smooth_fallback: bool = True, paced: bool = False,
+           split_depth: int = SPLIT_DEPTH) -> Retimed:
     """The fastest traversal of `path` (q(s), one row per joint, over any interval of s) that
     starts and ends at rest and keeps |dq/dt| <= velocity_limits and |d²q/dt²| <=
     acceleration_limits (scalars or one per joint), stretched uniformly in time to
@@ -232,8 +239,11 @@ def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
     A `PiecewisePolynomial` path whose tangent dq/ds jumps at a break (a first-order hold
     through waypoints) is retimed piece by piece, stopping at each such corner. The result is
     checked against the limits between grid points and slowed uniformly if it exceeds them.
-    If no grid gives a solution, each piece follows a quintic smoothstep in time, as slow as
-    the limits need (`_smoothstep`), unless `smooth_fallback` is False: then it raises
+    Each piece takes the first grid that gives a solution. A piece that none does is halved at
+    its middle break and each half retimed alone, from rest to rest, up to `split_depth` times
+    (`_halved`), so that one spot Toppra cannot pass slows only the part of the path around
+    it. A part still without a solution follows a quintic smoothstep in time, as slow as the
+    limits need (`_smoothstep`), unless `smooth_fallback` is False: then it raises
     RetimingError.
 
     `paced`: the path (a PiecewisePolynomial) has a pace as its last row (`path_through`),
@@ -260,19 +270,22 @@ def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
         return Retimed(PiecewisePolynomial.ZeroOrderHold([0.0, duration], np.hstack([q, q])),
                        duration, "none", 0.0)
     grids = ["default", *(f"uniform-{n}" for n in uniform_grids)]
-    for grid in grids:
-        scalings = _solve(pieces, grid, margin * v_max, margin * a_max)
-        if scalings is not None:
-            break
-        logger.info("Toppra found no solution on the %s grid", grid)
-    else:
+    v_plan, a_plan = margin * v_max, margin * a_max
+    leaves = [leaf for p in pieces for leaf in _halved(p, grids, v_plan, a_plan, split_depth)]
+    unsolved = [p for p, s, _ in leaves if s is None]
+    if unsolved:
         if not smooth_fallback:
             raise RetimingError(f"Toppra found no time parameterization of the path "
                                 f"(s in [{path.start_time():g}, {path.end_time():g}]) on any "
-                                f"grid: {', '.join(grids)}")
-        logger.info("Toppra found no solution on any grid; a smoothstep in time instead")
-        grid = "smoothstep"
-        scalings = [_smoothstep(p, margin * v_max, margin * a_max) for p in pieces]
+                                f"grid: {', '.join(grids)}, nor of {len(unsolved)} of its "
+                                f"parts halved {split_depth} times")
+        logger.info("Toppra found no solution on any grid for %d of %d parts of the path; "
+                    "a smoothstep in time there instead", len(unsolved), len(leaves))
+        leaves = [(p, _smoothstep(p, v_plan, a_plan) if s is None else s,
+                   "smoothstep" if s is None else g) for p, s, g in leaves]
+    order = [*grids, "split", "smoothstep"]
+    grid = max((g for _, _, g in leaves), key=order.index)
+    pieces, scalings = [p for p, _, _ in leaves], [s for _, s, _ in leaves]
     # the pace is met at Toppra's grid points: it is a pace, not a limit of the arm's
     excess = max(_limit_excess(p.Block(0, 0, dof, 1) if paced else p, s, v_max[:dof],
                                a_max[:dof]) for p, s in zip(pieces, scalings, strict=True))
@@ -407,6 +420,26 @@ def _solve(pieces: list[Trajectory], grid: str, v_max: np.ndarray,
             return None
         scalings.append(s)
     return scalings
+
+
+def _halved(piece: Trajectory, grids: list[str], v_max: np.ndarray, a_max: np.ndarray,
+            depth: int) -> list[tuple[Trajectory, PiecewisePolynomial | None, str]]:
+    """(part, s(t), grid name) for the piece, on the first grid of `grids` that gives a
+    solution; where none does, for its two halves (split at its middle break, each from rest
+    to rest, named "split"), each the same way, `depth` times at most. A part without a
+    solution has s(t) None."""
+    for grid in grids:
+        scalings = _solve([piece], grid, v_max, a_max)
+        if scalings is not None:
+            return [(piece, scalings[0], grid)]
+    n = piece.get_number_of_segments() if isinstance(piece, PiecewisePolynomial) else 1
+    if depth <= 0 or n < 2:
+        return [(piece, None, "smoothstep")]
+    logger.info("Toppra found no solution on any grid for s in [%g, %g]; retiming its halves",
+                piece.start_time(), piece.end_time())
+    halves = [h for h in (piece.slice(0, n // 2), piece.slice(n // 2, n - n // 2)) if _moves(h)]
+    return [(part, s, "split" if s is not None else g)
+            for h in halves for part, s, g in _halved(h, grids, v_max, a_max, depth - 1)]
 
 
 def _smoothstep(piece: Trajectory, v_max: np.ndarray, a_max: np.ndarray,
