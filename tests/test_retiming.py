@@ -284,13 +284,13 @@ def test_one_spot_without_a_solution_slows_only_the_part_around_it(monkeypatch):
     np.testing.assert_allclose(split.trajectory.value(0.0).ravel(), waypoints[0], atol=1e-9)
     np.testing.assert_allclose(split.trajectory.value(split.duration).ravel(), waypoints[-1],
                                atol=1e-9)
-    with pytest.raises(RetimingError, match="nor of 1 of its parts halved 5 times"):
+    with pytest.raises(RetimingError, match="nor of 1 of its parts halved 8 times"):
         retime(path, velocity_limits=V, acceleration_limits=A, smooth_fallback=False)
     whole = retime(path, velocity_limits=V, acceleration_limits=A, split_depth=0)
     monkeypatch.setattr(retiming, "Toppra", Toppra)
     optimal = retime(path, velocity_limits=V, acceleration_limits=A)
     assert optimal.grid == "default"
-    # stopping at each halving costs little (33 s here, the optimum 34 s: its check slows it);
+    # stopping at each halving costs little (32.9 s here, the optimum 32.8 s);
     # the smoothstep over the whole path, slowed by the bend, 79 s
     assert split.duration < 1.5 * optimal.duration < whole.duration
 

@@ -46,9 +46,11 @@ logger = logging.getLogger(__name__)
 #: Uniform grids tried, in order, when Toppra finds no solution on its own default grid.
 UNIFORM_GRIDS = (100, 200, 400)
 #: How many times a piece that Toppra finds no solution for on any grid is halved (see
-#: `retime`): fork seed 9 (stop 32) failed at one spot near the end of a 1630-knot carry,
-#: and the smoothstep over the whole of it, slowed by that spot, had moved 2 mm in 100 s.
-SPLIT_DEPTH = 5
+#: `retime`). Fork seed 9's carry (stop 32, 189 waypoints, paced over 45 s) had one spot near
+#: its end without a solution, where the follow meets a join; the smoothstep over all of it
+#: took 1020 s. Halved 5 times, 106 s (a smoothstep over the last 1.8 of its 23 rad); 8 times,
+#: 98 s, all of it Toppra's.
+SPLIT_DEPTH = 8
 #: The fraction of the limits Toppra plans to.
 MARGIN = 0.95
 TRACKING_ERROR = 0.02  # rad a joint may lag its command (see tracking_acceleration_limits)
@@ -237,8 +239,9 @@ def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
     (`Toppra.CalcGridPoints`), then on each uniform grid of `uniform_grids` points in turn;
     either way with grid points added on both sides of each break where d²q/ds² jumps.
     A `PiecewisePolynomial` path whose tangent dq/ds jumps at a break (a first-order hold
-    through waypoints) is retimed piece by piece, stopping at each such corner. The result is
-    checked against the limits between grid points and slowed uniformly if it exceeds them.
+    through waypoints) is retimed piece by piece, stopping at each such corner. Each piece's
+    result is checked against the limits between grid points and slowed uniformly if it
+    exceeds them.
     Each piece takes the first grid that gives a solution. A piece that none does is halved at
     its middle break and each half retimed alone, from rest to rest, up to `split_depth` times
     (`_halved`), so that one spot Toppra cannot pass slows only the part of the path around
@@ -285,15 +288,16 @@ def retime(path: Trajectory, *, velocity_limits, acceleration_limits,
                    "smoothstep" if s is None else g) for p, s, g in leaves]
     order = [*grids, "split", "smoothstep"]
     grid = max((g for _, _, g in leaves), key=order.index)
-    pieces, scalings = [p for p, _, _ in leaves], [s for _, s, _ in leaves]
-    # the pace is met at Toppra's grid points: it is a pace, not a limit of the arm's
-    excess = max(_limit_excess(p.Block(0, 0, dof, 1) if paced else p, s, v_max[:dof],
-                               a_max[:dof]) for p, s in zip(pieces, scalings, strict=True))
-    time_scaling = _concatenate(scalings)
-    if excess > 1.0:
-        logger.info("Toppra's %s-grid solution exceeds the limits by a factor %.4f between "
-                    "grid points; slowing it down", grid, excess)
-        time_scaling.ScaleTime(excess)
+    for p, s, g in leaves:
+        # the pace is met at Toppra's grid points: it is a pace, not a limit of the arm's
+        excess = _limit_excess(p.Block(0, 0, dof, 1) if paced else p, s, v_max[:dof],
+                               a_max[:dof])
+        if excess > 1.0:  # each part alone: it starts and ends at rest
+            logger.info("the %s solution for s in [%g, %g] exceeds the limits by a factor "
+                        "%.4f between grid points; slowing it down", g, p.start_time(),
+                        p.end_time(), excess)
+            s.ScaleTime(excess)
+    time_scaling = _concatenate([s for _, s, _ in leaves])
     optimal = time_scaling.end_time()
     if optimal < min_duration:
         time_scaling.ScaleTime(min_duration / optimal)
