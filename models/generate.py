@@ -164,11 +164,16 @@ def _box(name, xyz, rpy, size, rgba, collide=True) -> str:
     return out
 
 
-# The spheres stand 8 mm apart along the pad and 7 mm across it, so the channels between
-# them (2 and 1 mm) are narrower than any part of a dish: a 3 x 2 grid of 2 mm spheres left
-# one 12 mm wide across the pad, and a cup's 12 mm handle bar wedged in it (stop 28).
-PAD_SPHERE = 0.003
-PAD_GRID = (4, 3)  # spheres along the pad's length, across its width
+# The spheres of 1.5 mm stand 3 and 2.8 mm apart, so that no channel is left between them: a
+# 3 x 2 grid of 2 mm spheres left one 12 mm wide across the pad, and a cup's 12 mm handle
+# bar wedged in it (stop 28). And so that a strip as thin as a fork's handle (3.3 mm, the
+# purple fork's), lying across the pad any way, touches several spheres far apart along it:
+# with a 4 x 3 grid of 3 mm spheres (8 and 7 mm apart) the orange fork's 4 mm handle touched
+# one sphere on each pad, and with no friction about the line between the two, the fork
+# spun in the fingers from 32 to 68 degrees in 0.1 s (fork seed 3, traced every 10 ms at
+# stop 33).
+PAD_SPHERE = 0.0015
+PAD_GRID = (10, 7)  # spheres along the pad's length, across its width
 
 
 def _pad_spheres(side: str, sign: int) -> str:
