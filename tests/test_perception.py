@@ -92,7 +92,7 @@ def test_points_20_cm_away_are_not_the_robots(robot_geometry, base):
     assert not robot_geometry[base].near(points, Q_READY, 0.08).any()
     # ... and the robot's points at Q_READY are no longer its points once it has swung away
     hand = oracle.geometry_centres[["pad_sphere" in n for n in oracle.names]]
-    assert len(hand) == 24  # a 4 x 3 grid of spheres on each pad
+    assert len(hand) == 140  # a 10 x 7 grid of spheres on each pad
     assert robot_geometry[base].near(hand, Q_READY, 0.08).all()
     assert not robot_geometry[base].near(hand, Q_SWUNG, 0.08).any()
 
