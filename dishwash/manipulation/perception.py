@@ -88,13 +88,22 @@ class RobotGeometry:
         self._fr3, self._hand = add_fr3_and_hand(self._plant, X_WBase)
         self._plant.Finalize()
         inspector = scene_graph.model_inspector()
-        self._geometries = []
+        # per body: its collision primitives, and a ball about them all (centre and radius in
+        # the body's frame): only the points within the ball (and the margin) are tested
+        # against each primitive; the pads alone have 140 spheres
+        self._bodies = []
         for inst in (self._fr3, self._hand):
             for i in self._plant.GetBodyIndices(inst):
                 body = self._plant.get_body(i)
-                for g in self._plant.GetCollisionGeometriesForBody(body):
-                    self._geometries.append((body, inspector.GetShape(g),
-                                             inspector.GetPoseInFrame(g)))
+                shapes = [(inspector.GetShape(g), inspector.GetPoseInFrame(g))
+                          for g in self._plant.GetCollisionGeometriesForBody(body)]
+                if not shapes:
+                    continue
+                centres = np.array([X_BG.translation() for _, X_BG in shapes])
+                centre = centres.mean(axis=0)
+                radius = max(np.linalg.norm(c - centre) + _bound(shape)
+                             for c, (shape, _) in zip(centres, shapes, strict=True))
+                self._bodies.append((body, centre, radius, shapes))
         self._diagram = builder.Build()  # keeps the plant alive
         self._context = self._plant.CreateDefaultContext()
 
@@ -109,11 +118,29 @@ class RobotGeometry:
         near = np.zeros(len(points_W), bool)
         if not len(points_W):
             return near
-        for body, shape, X_BG in self._geometries:
-            X_WG = plant.EvalBodyPoseInWorld(ctx, body).multiply(X_BG)
-            p_G = X_WG.inverse().multiply(points_W.T).T
-            near |= _shape_distance(shape, p_G) < margin
+        for body, centre, radius, shapes in self._bodies:
+            p_B = plant.EvalBodyPoseInWorld(ctx, body).inverse().multiply(points_W.T).T
+            close = np.flatnonzero(~near & (np.linalg.norm(p_B - centre, axis=1)
+                                            < radius + margin))
+            for shape, X_BG in shapes:
+                if not close.size:
+                    break
+                p_G = X_BG.inverse().multiply(p_B[close].T).T
+                inside = _shape_distance(shape, p_G) < margin
+                near[close[inside]] = True
+                close = close[~inside]
         return near
+
+
+def _bound(shape) -> float:
+    """The radius of a ball about a primitive's origin that holds it."""
+    if isinstance(shape, Sphere):
+        return shape.radius()
+    if isinstance(shape, (Capsule, Cylinder)):
+        return shape.length() / 2 + shape.radius()
+    if isinstance(shape, Box):
+        return float(np.linalg.norm([shape.width(), shape.depth(), shape.height()])) / 2
+    raise TypeError(f"robot geometry {type(shape).__name__} is not a primitive")
 
 
 @dataclass(frozen=True)
