@@ -19,6 +19,7 @@ from dishwash.manipulation.grasps import (
     Grasp,
     MeshQuery,
     _closed_finger_points,
+    _varied,
     antipodal_pair,
     diverse,
     grasps_at,
@@ -286,19 +287,45 @@ def test_mesh_query_on_the_lever():
     assert query.crossings(np.array([-0.05, 0.0, 0.05]), np.array([1.0, 0, 0]), 0.03) == []
 
 
-def test_pushes_try_each_offset_before_another_approach():
-    """Beside a faucet's column the demonstrated spot may leave the fingers no room while
-    8 mm to one side does: the first candidates are at distinct spots on the pushed face,
-    the demonstrated one first, each facing along the push."""
+def test_pushes_vary_their_approach_face_and_spot():
+    """The demonstrated spot from straight above first; then, of the first dozen, several
+    approach directions, every face of the fingers and several spots on the pushed face
+    (ranked by score alone, the four faces tie and the one approach nearest straight down
+    took a lever's first 26 of 28 tries, cup seed 3 at stop 34), all from above and each
+    facing along the push."""
     contact = np.array([0.009, 0.0, 0.08])  # on the +x face, near the top
     pushes = push_contacts(_lever(), contact, RigidTransform(), [-1.0, 0.0, 0.0])
-    spots = [tuple(np.round(g.X_OG.translation(), 4)) for g in pushes[:5]]
-    assert len(set(spots)) == 5
-    assert np.linalg.norm(np.array(spots[0])[1:] - contact[1:]) < 1e-6
+    first = pushes[0]
+    np.testing.assert_allclose(first.X_OG.rotation().col(2), [0.0, 0.0, -1.0], atol=1e-9)
+    spots = [tuple(np.round(g.X_OG.translation()[1:], 4)) for g in pushes]
+    assert spots[0] == tuple(contact[1:])
+    dozen = pushes[:12]
+    approaches = {tuple(np.round(g.X_OG.rotation().col(2), 3)) for g in dozen}
+    assert len(approaches) >= 4
+    assert {g.push_face for g in dozen} == set(PUSH_FACES)
+    assert len(set(spots[:12])) >= 4
+    assert all(g.X_OG.rotation().col(2)[2] < 0.0 for g in dozen)
+    assert len(pushes) == 52
     for g in pushes:
         assert g.push and g.opening == 0.0
         np.testing.assert_allclose(g.X_OG.rotation().multiply(np.asarray(g.push_face)),
                                    [-1.0, 0.0, 0.0], atol=1e-9)
+
+
+def test_varied_goes_round_the_approaches_and_faces_before_repeating_them():
+    """Four faces tie at each of three approaches, each approach 0.1 worse than the last:
+    by score alone the four faces of the best approach come first; `_varied` takes each
+    approach once, then again, and no face twice before every face once."""
+    cands = [((k, face, (0, 0)), Grasp(RigidTransform(), 0.0, 1.0 - 0.1 * k, push=True,
+                                       push_face=face))
+             for k in range(3) for face in PUSH_FACES]
+    taken = _varied(cands, 12)
+    kinds = [next(kd for kd, g in cands if g is t) for t in taken]
+    assert [k for k, _, _ in kinds] == [0, 1, 2] * 4
+    assert len({f for _, f, _ in kinds[:4]}) == 4
+    assert len({(k, f) for k, f, _ in kinds}) == 12  # each pair once
+    assert len(_varied(cands, 5)) == 5
+    assert _varied([], 5) == []
 
 
 def test_a_push_may_use_any_face_of_the_closed_fingers():

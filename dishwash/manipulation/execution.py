@@ -69,7 +69,7 @@ SETTLE = 0.3  # s after a motion's end before the next step
 SETTLE_TOLERANCE = 0.01  # rad: the arm is where its motion ended
 SETTLE_TIMEOUT = 3.0  # s after a motion's end
 GRASPS_PER_LOCATION = 12
-PUSHES_PER_LOCATION = 52  # the best approach of each face at each spot, about
+PUSHES_PER_LOCATION = 52  # push contacts tried per location (`grasps._varied` orders them)
 PUSH_FURTHER = 1.15  # of the demonstrated turn of a pushed lever
 MIN_OPENING = 0.003  # m: a hand closed further than this holds nothing
 # m the hand opens wider than what it holds to let go (each finger 6 mm clear of it), not

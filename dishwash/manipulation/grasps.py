@@ -410,8 +410,8 @@ def push_contacts(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, push_O
     before it arrives. The push may land up to 1.8 cm to
     either side of the location, on the same face or up to 4 mm beyond its edge (the fingers
     are wider than a lever's handle, and a finger beside the handle can meet the faucet).
-    Best first: at the location, approaching from above; then the best of each other offset
-    in turn."""
+    Best first: at the location, approaching from above; then `_varied`: each next the
+    best of those least like the ones already taken."""
     query = MeshQuery(mesh)
     d = np.asarray(push_O, float)
     d /= max(np.linalg.norm(d), 1e-12)
@@ -447,13 +447,40 @@ def push_contacts(mesh: trimesh.Trimesh, contact_O, X_WO: RigidTransform, push_O
             if query.distance(path).min() < FINGER_CLEARANCE:
                 continue
             score = float(a @ down_O) - 20.0 * np.hypot(du, dv)
-            out.append(((du, dv), Grasp(X_OG, 0.0, score, push=True, push_face=face)))
-    # Round the offsets in turn, each one's best approach first: beside a faucet's column
-    # the location itself may leave no room for the fingers while 1 cm to one side does.
-    by_offset: dict = {}
-    for offset, g in sorted(out, key=lambda item: -item[1].score):
-        by_offset.setdefault(offset, []).append(g)
-    queues = sorted(by_offset.values(), key=lambda q: -q[0].score)
-    ranked = [q[i] for i in range(max(map(len, queues), default=0)) for q in queues
-              if i < len(q)]
-    return ranked[:limit]
+            out.append(((k, face, (du, dv)), Grasp(X_OG, 0.0, score, push=True,
+                                                   push_face=face)))
+    return _varied(out, limit)
+
+
+# What taking a candidate like one already taken costs it in `_varied`, per like one: of
+# the same approach direction, finger face and spot on the surface.
+REPEAT_COST = (0.25, 0.15, 0.1)
+
+
+def _varied(candidates: list, limit: int) -> list[Grasp]:
+    """Up to `limit` of the (kinds, grasp) pairs, the best first, then each next the one
+    whose score less REPEAT_COST for each kind it shares with those already taken is
+    highest. Ranked by score alone, the four faces of the fingers tie, and a spot's few
+    approaches nearest straight down took all of a lever's tries: cup seed 3, stop 34, had
+    26 of its first 28 from one direction, at the edge of the arm's reach, while a
+    tilted one came in at pair 48. Beside a faucet's column the demonstrated spot may also
+    leave the fingers no room while 1 cm to one side does: the spots vary too."""
+    if not candidates:
+        return []
+    score = np.array([g.score for _, g in candidates])
+    ids = []  # each kind's values numbered: one row per kind, one column per candidate
+    for column in zip(*(kinds for kinds, _ in candidates), strict=True):
+        number = {v: i for i, v in enumerate(dict.fromkeys(column))}
+        ids.append([number[v] for v in column])
+    ids = np.array(ids)
+    used = np.zeros((len(REPEAT_COST), len(candidates)))  # taken so far, by kind and value
+    left = np.ones(len(candidates), bool)
+    taken = []
+    while left.any() and len(taken) < limit:
+        worth = np.where(left, score - np.asarray(REPEAT_COST) @ np.take_along_axis(
+            used, ids, axis=1), -np.inf)
+        k = int(np.argmax(worth))
+        left[k] = False
+        used[np.arange(len(REPEAT_COST)), ids[:, k]] += 1
+        taken.append(candidates[k][1])
+    return taken
