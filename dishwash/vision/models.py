@@ -23,6 +23,7 @@ import trimesh
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
+from scipy import sparse
 from scipy.spatial import cKDTree
 
 from dishwash.fileio import atomic_write
@@ -113,14 +114,40 @@ def decimate(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
     return trimesh.Trimesh(np.asarray(o3m.vertices), np.asarray(o3m.triangles))
 
 
+def umbrella(mesh: trimesh.Trimesh) -> sparse.csr_matrix:
+    """The equal-weight Laplacian averaging operator: each vertex to the mean of the
+    vertices it shares an edge with, every row summing to 1. trimesh's own
+    (`laplacian_calculation`, 5.2) counts an edge once per face it bounds when it
+    normalises but once in all when it averages, so at an edge three or more faces share
+    (Poisson meshes cropped and cut have hundreds) a row sums to less than 1, and each pass
+    of a filter pulls those vertices toward the origin: on fork seed 6's kitchen (stop 38)
+    507 of 105 848 rows summed below 1, ten Taubin passes moved vertices up to 26 cm, and
+    a convex part of the faucet's reached 14 cm into the room in front of it."""
+    edges = mesh.edges_unique
+    n = len(mesh.vertices)
+    adjacency = sparse.coo_matrix(
+        (np.ones(2 * len(edges)), (edges.ravel(order="F"), edges[:, ::-1].ravel(order="F"))),
+        shape=(n, n)).tocsr()
+    degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)
+    return sparse.diags(1.0 / degree) @ adjacency
+
+
+def smoothed(mesh: trimesh.Trimesh, iterations: int) -> trimesh.Trimesh:
+    """A copy of the mesh after `iterations` Taubin passes (which even out depth noise
+    without shrinking the surface) over `umbrella`."""
+    out = mesh.copy()
+    trimesh.smoothing.filter_taubin(out, iterations=iterations,
+                                    laplacian_operator=umbrella(out))
+    return out
+
+
 def convex_parts(mesh: trimesh.Trimesh, settings: Decomposition = OBJECT_PARTS,
                  seed: int = 0) -> list[trimesh.Trimesh]:
     """CoACD's approximate convex decomposition of the mesh, decimated first: a room-sized
     Poisson mesh has far more triangles than collision needs."""
     coacd.set_log_level("error")
     if settings.smooth:
-        mesh = mesh.copy()
-        trimesh.smoothing.filter_taubin(mesh, iterations=settings.smooth)
+        mesh = smoothed(mesh, settings.smooth)
     mesh = decimate(mesh, settings.max_faces)
     parts = coacd.run_coacd(
         coacd.Mesh(mesh.vertices, mesh.faces), threshold=settings.threshold,
