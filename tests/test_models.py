@@ -59,18 +59,21 @@ def test_poisson_gives_the_same_surface_every_time():
 def test_smoothing_keeps_a_flat_surface_where_it_is_at_edges_three_faces_share():
     """A flat grid 1 m up with fins on some of its edges (three faces on one edge, as a
     cropped Poisson mesh has): a Taubin pass averages points of the plane, so every vertex
-    stays in it. Over trimesh's own operator those on the fins sank toward the origin."""
+    stays in it, and a vertex on no face stays put. Over trimesh's own operator those on
+    the fins sank toward the origin."""
     n = 8
     x, y = np.meshgrid(np.linspace(0.4, 0.6, n), np.linspace(0.4, 0.6, n))
     vertices = np.column_stack([x.ravel(), y.ravel(), np.ones(n * n)])
     cells = [i * n + j for i in range(n - 1) for j in range(n - 1)]
     faces = [f for c in cells for f in ([c, c + 1, c + n + 1], [c, c + n + 1, c + n])]
     fins = [[c, c + n + 1, (c + 3 * n) % (n * n)] for c in cells[::5]]  # on the diagonals
+    vertices = np.vstack([vertices, [0.5, 0.5, 1.0]])  # and one on no face
     mesh = trimesh.Trimesh(vertices, faces + fins, process=False)
     _, count = np.unique(mesh.edges_sorted, axis=0, return_counts=True)
     assert (count == 3).sum() == len(fins)
     out = smoothed(mesh, 10)
     np.testing.assert_allclose(out.vertices[:, 2], 1.0, atol=1e-9)
+    np.testing.assert_array_equal(out.vertices[-1], vertices[-1])
     np.testing.assert_array_equal(mesh.vertices, vertices)  # the input is left alone
 
 

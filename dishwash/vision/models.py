@@ -116,7 +116,7 @@ def decimate(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
 
 def umbrella(mesh: trimesh.Trimesh) -> sparse.csr_matrix:
     """The equal-weight Laplacian averaging operator: each vertex to the mean of the
-    vertices it shares an edge with, every row summing to 1. trimesh's own
+    vertices it shares an edge with (one on none to itself), every row summing to 1. trimesh's own
     (`laplacian_calculation`, 5.2) counts an edge once per face it bounds when it
     normalises but once in all when it averages, so at an edge three or more faces share
     (Poisson meshes cropped and cut have hundreds) a row sums to less than 1, and each pass
@@ -128,8 +128,10 @@ def umbrella(mesh: trimesh.Trimesh) -> sparse.csr_matrix:
     adjacency = sparse.coo_matrix(
         (np.ones(2 * len(edges)), (edges.ravel(order="F"), edges[:, ::-1].ravel(order="F"))),
         shape=(n, n)).tocsr()
-    degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)
-    return sparse.diags(1.0 / degree) @ adjacency
+    degree = np.asarray(adjacency.sum(axis=1)).ravel()
+    alone = degree == 0  # a vertex on no edge stays where it is
+    return sparse.diags(1.0 / np.where(alone, 1.0, degree)) @ adjacency + sparse.diags(
+        alone.astype(float))
 
 
 def smoothed(mesh: trimesh.Trimesh, iterations: int) -> trimesh.Trimesh:
