@@ -594,20 +594,26 @@ def test_a_follow_whose_own_solve_fails_takes_the_configurations_the_reach_check
     assert failed.failure is not None and "unreachable at key pose 3" in failed.failure
 
 
-def test_a_push_whose_path_changes_the_arms_branch_is_refused(box_scene, monkeypatch):
-    """A push is not joined by RRT-Connect (the finger would leave the lever): a contact
-    whose push changes the arm's branch is refused, one whose push does not is taken."""
-    import dishwash.manipulation.motion as motion
-
+def _cube_push(box_scene) -> tuple:
+    """The box scene's cube pushed along `_lift_and_carry` by its first two pinches made
+    pushes: (X_WO, models, grasps, the reach's request, its one proposal)."""
     root, cube, X_WO = box_scene
-    models = _Models(RigidTransform())
     grasps = tuple(replace(g, push=True) for g in _cube_grasps(cube, X_WO)[:2])
     poses = _lift_and_carry(X_WO)
     table = MeshBody("table", (str(root / "table.obj"),))
     request = PlanRequest(step=1, kind="reach", q_start=Q_READY, touching=("cube",),
                           bodies=(table, MeshBody("cube", (str(root / "cube.obj"),), X_WO)),
                           poses=poses, grasps=grasps, label="push")
-    proposals = propose(list(poses), "none", tilt=False)[:1]
+    return (X_WO, _Models(RigidTransform()), grasps, request,
+            propose(list(poses), "none", tilt=False)[:1])
+
+
+def test_a_push_whose_path_changes_the_arms_branch_is_refused(box_scene, monkeypatch):
+    """A push is not joined by RRT-Connect (the finger would leave the lever): a contact
+    whose push changes the arm's branch is refused, one whose push does not is taken."""
+    import dishwash.manipulation.motion as motion
+
+    X_WO, models, grasps, request, proposals = _cube_push(box_scene)
 
     def follow_ik(models, model, poses, q_start, rng, **kw):
         q = np.repeat(np.asarray(q_start)[None], len(poses), axis=0)
@@ -621,6 +627,40 @@ def test_a_push_whose_path_changes_the_arms_branch_is_refused(box_scene, monkeyp
     jump = None
     taken = plan_ik(request, proposals, models, np.random.default_rng(0))
     assert taken.failure is None and taken.carry
+
+
+def test_a_push_refused_from_the_contacts_first_configuration_is_tried_from_others(
+        box_scene, monkeypatch):
+    """After every pair, a push that reached its contact clear and could not push from
+    there (its arm's branch left the push no way: fork and cup seed 3, stop 39) is planned
+    again from other configurations at the same contact (`_with_the_push`), and taken from
+    one whose push is clear. Without those restarts it is refused."""
+    import dishwash.manipulation.motion as motion
+
+    X_WO, models, grasps, request, proposals = _cube_push(box_scene)
+    blocked = []  # the contact configurations the first pass found: no push from them
+
+    def follow_ik(models, model, poses, q_start, rng, **kw):
+        q = np.repeat(np.asarray(q_start)[None], len(poses), axis=0)
+        if len(blocked) < len(grasps):
+            blocked.append(np.asarray(q_start))
+        if any(np.max(np.abs(q_start - b)) < MAX_JUMP for b in blocked):
+            q[len(q) // 2:, 0] += 2 * MAX_JUMP
+        return q, "", list(poses)
+
+    monkeypatch.setattr(motion, "_follow_ik", follow_ik)
+    plan = plan_ik(request, proposals, models, np.random.default_rng(0))
+    assert plan.failure is None and plan.tried > len(grasps)
+    assert all(np.max(np.abs(plan.q[-1] - b)) >= MAX_JUMP for b in blocked)
+    kinematic = models.get((), (), 0.0)  # at the contact all the same
+    contact = X_WO.multiply(plan.grasp.X_OG)
+    assert np.linalg.norm(kinematic.X_WG(plan.q[-1]).translation()
+                          - contact.translation()) < 0.005
+    blocked.clear()
+    monkeypatch.setattr(motion, "PUSH_RESTARTS", 0)
+    refused = plan_ik(request, proposals, models, np.random.default_rng(0))
+    assert refused.failure is not None and refused.tried == len(grasps)
+    assert "the push changes the arm's branch" in refused.failure
 
 
 def test_a_carry_that_takes_the_held_object_through_the_kitchen_is_refused(box_scene,

@@ -12,11 +12,14 @@ next, and of those whose carry is clear the one with the fewest branch changes i
 first (the next if its join fails). RrtConnectPlanner links the step's start
 configuration to the IK solutions by RRT-Connect where they are not already joined, and
 checks every segment at fine resolution. Either reports a motion planning failure when no
-proposal works.
+proposal works. A push that reached its contact clear and could not push from the arm's
+configuration there is tried again, once every pair was, from other configurations at
+the same contact.
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 from collections import Counter
 from dataclasses import dataclass, replace
@@ -39,6 +42,9 @@ logger = logging.getLogger(__name__)
 FEASIBILITY_POSES = 6  # key poses of the maintained contact checked while choosing a grasp
 MAX_TRIES = 60  # (proposal, grasp) pairs tried for one reach
 GRASPS_PER_PROPOSAL = 4  # the best grasps tried with each proposal
+# random starts for each push that reached its contact clear and could not push, after every
+# pair was tried (`_with_the_push`)
+PUSH_RESTARTS = 6
 MAX_JUMP = 0.5  # rad between successive IK answers of a carried path before RRT joins them
 FILL_DEPTH = 3  # halvings of a carried step whose joint segment collides (_fill_in)
 # m a retreat may start inside the reconstructed kitchen, and back out along its approach
@@ -242,112 +248,151 @@ def plan_ik(request, proposals: list, models: _Models, rng: np.random.Generator)
 
 
 def _plan_reach(request, proposals, models, rng) -> IkPlan:
-    X_ref = request.poses[0].X_WO
-    tried = 0
-    reasons = []
+    tried, reasons, pushes = 0, [], []
     regular = [p for p in proposals if not p.free]
     per_proposal = max(GRASPS_PER_PROPOSAL, MAX_TRIES // max(1, len(regular)))
     # the freed proposals last, past the others' MAX_TRIES: only where none of them carries
     pairs = [(p, g) for p in regular for g in request.grasps[:per_proposal]][:MAX_TRIES] + [
         (p, g) for p in proposals if p.free for g in request.grasps[:GRASPS_PER_PROPOSAL]]
     for proposal, grasp in pairs:
-        X_WO = proposal.poses[0].X_WO
         tried += 1
-        reach_model = models.get(request.bodies, request.touching, grasp.opening, grasp)
-        X_OG = proposal.grip().multiply(grasp.X_OG)
-        X_WG = X_WO.multiply(X_OG)
-        # The grasp first (the hardest pose, near the support), then back out along
-        # the approach, each seeded from the last: the path in is that, reversed.
-        r = _solve_path(models, reach_model, grasp.approach(X_WG)[::-1], request.q_start,
-                        rng, starts=6)
-        if not r.success:
-            reasons.append(f"{r.reason} at approach pose {r.failed_index}")
-            continue
-        r = replace(r, q=np.asarray(r.q)[::-1])
-        strict = models.get(request.bodies, (), grasp.opening)
-        # the coarse convex parts cap a bowl's opening, so only before it
-        if not all(strict.config_free(q) for q in r.q[:grasp.clear_poses]):
-            reasons.append("the approach meets the object")
-            continue
-        if not reach_model.path_free(r.q):  # as the path planner will check it
-            reasons.append("the approach collides between its poses")
-            continue
-        follow = _sliding([k.X_WO.multiply(X_OG) for k in proposal.poses[1:]], X_WG,
-                          grasp.push)
-        if follow:
-            # carried, the object is in the hand, not where it stood
-            carry_bodies = tuple(b for b in _without_held(request.bodies)
-                                 if b.name not in request.touching)
-            carry = models.get(carry_bodies, (), max(grasp.width, 0.0), grasp)
-            axis = _free_axis(request, grasp)
-            keys = _subsample(list(zip(follow, proposal.poses[1:], strict=True)),
-                              FEASIBILITY_POSES)
-            bad = next(((k, f) for k, (X, key) in enumerate(keys)
-                        if not (f := _reachable(models, carry, X, (r.q[-1], request.q_start),
-                                                rng, axis, air=not key.touching)).success),
-                       None)
-            if bad is not None:
-                reasons.append(f"carrying: key pose {bad[0]}: {bad[1].reason}")
-                continue
-            # then the whole way, as the follow will solve it: from the grasp, each
-            # pose seeded from the last (a few separate poses can each be reachable
-            # while no one arm motion passes through them all)
-            dense, air, wet, times, joined = _dense(proposal.poses, X_OG)
-            dense, dry = _sliding(dense, X_WG, grasp.push), _dry(air, wet)
-            q_carry, why, reached = _follow_ik(models, carry, dense, r.q[-1], rng,
-                                               free_axis=axis, wet=wet, X_OG=X_OG,
-                                               air=dry, held=not grasp.push)
-            if why and axis is not None and any(wet):  # as the follow falls back
-                q_carry, why, reached = _follow_ik(models, carry, dense, r.q[-1], rng,
-                                                   free_axis=axis, air=dry,
-                                                   held=not grasp.push)
-            if why:
-                reasons.append(f"carrying: {why}")
-                continue
-            if grasp.push and _branch_changes(np.vstack([r.q[-1], q_carry])):
-                # RRT-Connect would join it with the finger off the lever (fork seed 6,
-                # stop 30: the water never came on)
-                reasons.append("carrying: the push changes the arm's branch")
-                continue
-            # With the object in the hand, filled in as the follow fills it in, the
-            # carry must clear the kitchen too (fork seed 1, stop 18: the arm passed,
-            # the fork's model did not; the follow refused it after the pinch).
-            if not grasp.push:
-                in_hand = (*carry_bodies, _in_hand(request, X_OG))
-                q_in, air_in, wet_in, _, joined_in = _fill_in(
-                    models, carry, reached, air, wet, times, q_carry, rng, joined=joined)
-                held = models.get(in_hand, (), max(grasp.width, 0.0))
-                if not _held_free(held, q_in, air_in, over_jumps=False, joined=joined_in):
-                    reasons.append("carrying: with the object in the hand, the carry "
-                                   "collides")
-                    continue
-                stream = _stream_model(request, in_hand, grasp.width, models)
-                if not _kept_out(stream, q_in, air_in, wet_in, over_jumps=False,
-                                 joined=joined_in):
-                    reasons.append("carrying: rinsed, the object passes under the stream "
-                                   "again")
-                    continue
-                # the way the planner is left must exist, with the object in the hand,
-                # planned as the follow's join will plan it
-                out = _out_of_stream(stream, q_in, air_in, wet_in)
-                if any(rrt_connect(_join_model(held, stream, out, k), q_in[k - 1], q_in[k],
-                                   rng=rng) is None
-                       for k in range(1, len(q_in)) if joined_in[k]):
-                    reasons.append("carrying: no way with the object in the hand from "
-                                   "the water to where it is set down")
-                    continue
-        else:
-            q_carry = None
-        # the grasp in the request's frame (the start pose is never tilted)
-        X_OG = X_ref.inverse().multiply(X_WO).multiply(X_OG)
-        logger.info("reach: proposal %s, turn %.0f deg, taken at pair %d (before it: %s)",
-                    proposal.variant, np.degrees(proposal.turn), tried,
-                    _counted(reasons) or "none")
-        return IkPlan(request.step, np.asarray(r.q), replace(grasp, X_OG=X_OG), tried=tried,
-                      carry=(proposal.variant, q_carry) if q_carry is not None else ())
+        if plan := _try_pair(request, proposal, grasp, models, rng, tried, reasons):
+            return plan
+        if grasp.push and reasons[-1].startswith("carrying"):
+            pushes.append((proposal, grasp))
+    # then the pushes that reached the lever clear and could not push it, their contact
+    # configuration chosen with the push (`_with_the_push`)
+    for (proposal, grasp), _ in itertools.product(pushes, range(PUSH_RESTARTS)):
+        if (q := _with_the_push(request, proposal, grasp, models, rng)) is not None:
+            tried += 1
+            if plan := _try_pair(request, proposal, grasp, models, rng, tried, reasons, q):
+                return plan
     return IkPlan(request.step, failure="motion planning: no proposal lets the arm "
                   f"{request.label} ({tried} tried: {_counted(reasons, 3) or 'no proposal'})",
                   tried=tried)
+
+
+def _carry_bodies(request) -> tuple:
+    """The reach's bodies as its carry meets them: the object touched is in the hand (or,
+    pushed, goes with the finger), not where it stood."""
+    return tuple(b for b in _without_held(request.bodies) if b.name not in request.touching)
+
+
+def _with_the_push(request, proposal, grasp, models, rng) -> np.ndarray | None:
+    """Another configuration of the arm at a push's contact: IK on the robot alone from a
+    random start, None unless it is clear of the kitchen. From the step's start, the
+    approach's IK finds the same one each time, and from there the arm's branch may leave
+    the lever's turn no way that is clear, while another branch at the same contact has
+    one: fork and cup seed 3 (stop 39) were refused all 52 pairs so, 8 of them clear at
+    the contact; the 17th, planned again with other random draws, was taken once in three."""
+    X_WG = proposal.poses[0].X_WO.multiply(proposal.grip().multiply(grasp.X_OG))
+    kinematic = models.get((), (), grasp.opening)
+    r = solve_ik_path(kinematic, [X_WG], rng.uniform(kinematic.lower, kinematic.upper),
+                      rng=rng, starts=1, min_distance=0.0)
+    model = models.get(request.bodies, request.touching, grasp.opening, grasp)
+    if not r.success or not model.config_free(r.q[0]):
+        return None
+    return np.asarray(r.q[0])
+
+
+def _try_pair(request, proposal, grasp, models, rng, tried: int, reasons: list,
+              q_seed=None) -> IkPlan | None:
+    """The reach by one (proposal, grasp) pair, its approach solved from `q_seed` (the
+    step's start if None); None, with why appended to `reasons`, if the pair is refused."""
+    X_ref = request.poses[0].X_WO
+    X_WO = proposal.poses[0].X_WO
+    reach_model = models.get(request.bodies, request.touching, grasp.opening, grasp)
+    X_OG = proposal.grip().multiply(grasp.X_OG)
+    X_WG = X_WO.multiply(X_OG)
+    # The grasp first (the hardest pose, near the support), then back out along
+    # the approach, each seeded from the last: the path in is that, reversed.
+    r = _solve_path(models, reach_model, grasp.approach(X_WG)[::-1],
+                    request.q_start if q_seed is None else q_seed,
+                    rng, starts=6)
+    if not r.success:
+        reasons.append(f"{r.reason} at approach pose {r.failed_index}")
+        return None
+    r = replace(r, q=np.asarray(r.q)[::-1])
+    strict = models.get(request.bodies, (), grasp.opening)
+    # the coarse convex parts cap a bowl's opening, so only before it
+    if not all(strict.config_free(q) for q in r.q[:grasp.clear_poses]):
+        reasons.append("the approach meets the object")
+        return None
+    if not reach_model.path_free(r.q):  # as the path planner will check it
+        reasons.append("the approach collides between its poses")
+        return None
+    follow = _sliding([k.X_WO.multiply(X_OG) for k in proposal.poses[1:]], X_WG,
+                      grasp.push)
+    if follow:
+        # carried, the object is in the hand, not where it stood
+        carry_bodies = _carry_bodies(request)
+        carry = models.get(carry_bodies, (), max(grasp.width, 0.0), grasp)
+        axis = _free_axis(request, grasp)
+        keys = _subsample(list(zip(follow, proposal.poses[1:], strict=True)),
+                          FEASIBILITY_POSES)
+        bad = next(((k, f) for k, (X, key) in enumerate(keys)
+                    if not (f := _reachable(models, carry, X, (r.q[-1], request.q_start),
+                                            rng, axis, air=not key.touching)).success),
+                   None)
+        if bad is not None:
+            reasons.append(f"carrying: key pose {bad[0]}: {bad[1].reason}")
+            return None
+        # then the whole way, as the follow will solve it: from the grasp, each
+        # pose seeded from the last (a few separate poses can each be reachable
+        # while no one arm motion passes through them all)
+        dense, air, wet, times, joined = _dense(proposal.poses, X_OG)
+        dense, dry = _sliding(dense, X_WG, grasp.push), _dry(air, wet)
+        q_carry, why, reached = _follow_ik(models, carry, dense, r.q[-1], rng,
+                                           free_axis=axis, wet=wet, X_OG=X_OG,
+                                           air=dry, held=not grasp.push)
+        if why and axis is not None and any(wet):  # as the follow falls back
+            q_carry, why, reached = _follow_ik(models, carry, dense, r.q[-1], rng,
+                                               free_axis=axis, air=dry,
+                                               held=not grasp.push)
+        if why:
+            reasons.append(f"carrying: {why}")
+            return None
+        if grasp.push and _branch_changes(np.vstack([r.q[-1], q_carry])):
+            # RRT-Connect would join it with the finger off the lever (fork seed 6,
+            # stop 30: the water never came on)
+            reasons.append("carrying: the push changes the arm's branch")
+            return None
+        # With the object in the hand, filled in as the follow fills it in, the
+        # carry must clear the kitchen too (fork seed 1, stop 18: the arm passed,
+        # the fork's model did not; the follow refused it after the pinch).
+        if not grasp.push:
+            in_hand = (*carry_bodies, _in_hand(request, X_OG))
+            q_in, air_in, wet_in, _, joined_in = _fill_in(
+                models, carry, reached, air, wet, times, q_carry, rng, joined=joined)
+            held = models.get(in_hand, (), max(grasp.width, 0.0))
+            if not _held_free(held, q_in, air_in, over_jumps=False, joined=joined_in):
+                reasons.append("carrying: with the object in the hand, the carry "
+                               "collides")
+                return None
+            stream = _stream_model(request, in_hand, grasp.width, models)
+            if not _kept_out(stream, q_in, air_in, wet_in, over_jumps=False,
+                             joined=joined_in):
+                reasons.append("carrying: rinsed, the object passes under the stream "
+                               "again")
+                return None
+            # the way the planner is left must exist, with the object in the hand,
+            # planned as the follow's join will plan it
+            out = _out_of_stream(stream, q_in, air_in, wet_in)
+            if any(rrt_connect(_join_model(held, stream, out, k), q_in[k - 1], q_in[k],
+                               rng=rng) is None
+                   for k in range(1, len(q_in)) if joined_in[k]):
+                reasons.append("carrying: no way with the object in the hand from "
+                               "the water to where it is set down")
+                return None
+    else:
+        q_carry = None
+    # the grasp in the request's frame (the start pose is never tilted)
+    X_OG = X_ref.inverse().multiply(X_WO).multiply(X_OG)
+    logger.info("reach: proposal %s, turn %.0f deg, taken at pair %d (before it: %s)",
+                proposal.variant, np.degrees(proposal.turn), tried,
+                _counted(reasons) or "none")
+    return IkPlan(request.step, np.asarray(r.q), replace(grasp, X_OG=X_OG), tried=tried,
+                  carry=(proposal.variant, q_carry) if q_carry is not None else ())
 
 
 def _counted(reasons: list, most: int | None = None) -> str:
