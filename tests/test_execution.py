@@ -955,7 +955,8 @@ def _two_objects_executor(tmp_path, opening: float):
     (so a failure goes on to them), the arm at Q_READY and the hand at `opening`: the
     executor, its context, the hand's fixed input and a grasp of the 5 cm box."""
     policy, root = _tiny_policy(tmp_path)
-    policy["primitives"].append({**policy["primitives"][0], "start": 2.0, "end": 3.0})
+    policy["primitives"].append({**policy["primitives"][0], "object": "outlet",
+                                 "start": 2.0, "end": 3.0})
     executor = PolicyExecutor(policy, root, q_home=Q_READY, work_dir=tmp_path / "work")
     context = executor.CreateDefaultContext()
     executor.GetInputPort("fr3.position_measured").FixValue(context, Q_READY)
@@ -989,6 +990,24 @@ def test_a_failure_with_the_dish_in_the_hand_lets_go_before_backing_out(tmp_path
     reaching = Progress(primitive=0, phase="reach", step=2, grasp=None)
     p = executor._fail(context, reaching, 1.0, "motion_planning", "no proposal reaches it")
     assert p.phase == "retreat" and p.request.kind == "move"
+
+
+def test_after_a_failure_the_failed_objects_later_primitives_are_skipped(tmp_path):
+    """The bowl, then the outlet, then the bowl again: the bowl's first primitive failing,
+    the executor backs out and goes on with the outlet's, and the bowl's second is never
+    started (it was shown from where the failed one would have left the bowl); the outlet's
+    failing too, nothing is left and the arm stays where it is."""
+    executor, context, hand, grasp = _two_objects_executor(tmp_path, 0.08)
+    policy = executor._policy
+    policy["primitives"].append({**policy["primitives"][0], "start": 4.0, "end": 5.0})
+    reaching = Progress(primitive=0, phase="reach", step=2)
+    p = executor._fail(context, reaching, 1.0, "motion_planning", "no proposal reaches it")
+    assert p.phase == "retreat" and p.primitive == 0 and p.given_up == ("bowl",)
+    p = executor._fail(context, replace(p, primitive=1, phase="reach"), 3.0,
+                       "motion_planning", "no proposal reaches it")
+    assert p.phase == "failed" and p.request.kind == "hold"
+    assert p.given_up == ("bowl", "outlet") and len(p.failures) == 2
+    assert p.failure.step == "make_contact bowl"
 
 
 def test_the_hand_lets_go_a_little_wider_than_what_it_closed_on(tmp_path):

@@ -344,6 +344,7 @@ class Progress:
     held: float = 0.0  # m: the hand's opening when it closed on the object (0: not closed)
     failure: Failure | None = None  # the first
     failures: tuple = ()  # all of them
+    given_up: tuple = ()  # the objects a primitive failed on: their later ones are skipped
     log: tuple = ()  # (time, text)
 
     def logged(self, t: float, text: str) -> Progress:
@@ -424,12 +425,18 @@ class PolicyExecutor(LeafSystem):
 
     def _fail(self, context, p: Progress, t: float, kind: str, message: str) -> Progress:
         """Records the failure; then, if another object's primitives follow and the arm can
-        get home, goes on with them (the rest of the task is still scored), else stops."""
+        get home, goes on with them (the rest of the task is still scored), else stops.
+        The failed object's own later primitives are skipped: they were shown from where
+        this one would have left it (a lever that was never turned on, pushed to turn it
+        off, drives the hand into the faucet: cup seed 3, stop 38)."""
         failure = Failure(kind, self._label(p.primitive), message)
+        obj = self.primitives[min(p.primitive, len(self.primitives) - 1)]["object"]
         p = replace(p.logged(t, f"failed ({kind}): {message}"),
-                    failure=p.failure or failure, failures=(*p.failures, failure))
+                    failure=p.failure or failure, failures=(*p.failures, failure),
+                    given_up=tuple(dict.fromkeys((*p.given_up, obj))))
         following = [j for j in range(p.primitive + 1, len(self.primitives))
-                     if self.primitives[j]["type"] == "make_contact"]
+                     if self.primitives[j]["type"] == "make_contact"
+                     and self.primitives[j]["object"] not in p.given_up]
         recovering = p.request.label.startswith("recover")
         q_now = np.asarray(self._q.Eval(context), float)
         if following and not recovering:
