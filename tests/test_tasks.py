@@ -6,7 +6,14 @@ from pydrake.systems.analysis import Simulator
 from dishwash.world.dishes import DISHES, bowl_capacity
 from dishwash.world.kitchens import KITCHENS
 from dishwash.world.station import make_sim_station
-from dishwash.world.tasks import TaskMonitor, TaskProgress, TaskSpec, success, update_progress
+from dishwash.world.tasks import (
+    TaskMonitor,
+    TaskProgress,
+    TaskSpec,
+    kitchen_collisions,
+    success,
+    update_progress,
+)
 from dishwash.world.world_state import WorldState
 
 from conftest import small
@@ -74,6 +81,30 @@ def test_pick_needs_both_fingers_and_nothing_else():
     assert not run([state([0.2, -0.4, 1.0], contacts=[*FINGERS, "sink"])])["Pick"]
     assert not run([state([0.2, -0.4, LAB.counter_height + 0.01], contacts=FINGERS)])["Pick"]
     assert run([state([0.2, -0.4, 1.0], contacts=FINGERS)])["Pick"]
+
+
+def test_kitchen_collisions_leave_out_the_lever_and_fingers_at_the_dishs_foot():
+    """A finger on the counter while it touches the bowl standing there is at the bowl's
+    foot (pinching a flat dish, the fingertips are on the counter), as is the hand on the
+    lever; the same finger on the counter off the bowl, on the faucet beside it, the hand
+    on the counter, or an arm link anywhere are not."""
+    def touches(*pairs):
+        c = {}
+        for a, b in pairs:
+            c.setdefault(a, set()).add(b)
+            c.setdefault(b, set()).add(a)
+        return WorldState(contacts=c)
+
+    at_foot = touches(("bowl", "counter"), ("fr3_leftfinger", "bowl"),
+                      ("fr3_leftfinger", "counter"), ("fr3_hand", "lever"))
+    assert kitchen_collisions(at_foot, "bowl") == set()
+    assert kitchen_collisions(at_foot) == {("fr3_leftfinger", "counter")}
+    off = touches(("bowl", "counter"), ("fr3_leftfinger", "counter"),
+                  ("fr3_rightfinger", "bowl"), ("fr3_rightfinger", "faucet"),
+                  ("fr3_hand", "bowl"), ("fr3_hand", "counter"), ("fr3_link5", "sink"))
+    assert kitchen_collisions(off, "bowl") == {
+        ("fr3_leftfinger", "counter"), ("fr3_rightfinger", "faucet"),
+        ("fr3_hand", "counter"), ("fr3_link5", "sink")}
 
 
 def test_monitor_in_a_diagram():

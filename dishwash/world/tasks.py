@@ -56,15 +56,21 @@ class TaskProgress:
     collisions: tuple = ()  # (time, robot body, kitchen part): first unintended touches
 
 
-def kitchen_collisions(state: WorldState) -> set[tuple[str, str]]:
+def kitchen_collisions(state: WorldState, dish: str | None = None) -> set[tuple[str, str]]:
     """The robot touching the kitchen where it is not meant to: any arm link or the hand
-    on any kitchen part, except the hand and fingers on the faucet lever."""
+    on any kitchen part, except the hand and fingers on the faucet lever, and a finger on
+    the part the `dish` stands on while that finger touches the dish too (at its foot: a
+    flat dish is pinched from the counter with the fingertips on it, and let go of where
+    it stands in the rack)."""
+    stands_on = state.contacts.get(dish, set()) if dish is not None else set()
     out = set()
     for body, touching in state.contacts.items():
         if not body.startswith("fr3_"):
             continue
         for part in touching & set(KITCHEN_PARTS):
             if part == "lever" and body in HAND_PARTS:
+                continue
+            if body in FINGERS and part in stands_on and dish in touching:
                 continue
             out.add((body, part))
     return out
@@ -79,7 +85,8 @@ def held_by_both_fingers(state: WorldState, dish: str) -> bool:
 def update_progress(progress: TaskProgress, state: WorldState, task: TaskSpec) -> TaskProgress:
     lifted = state.X_WO[task.dish].translation()[2] > task.rest_z + LIFT_CLEARANCE
     seen = {(a, b) for _, a, b in progress.collisions}
-    new = tuple((round(state.time, 3), a, b) for a, b in sorted(kitchen_collisions(state))
+    new = tuple((round(state.time, 3), a, b)
+                for a, b in sorted(kitchen_collisions(state, task.dish))
                 if (a, b) not in seen)
     return replace(
         progress,
