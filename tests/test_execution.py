@@ -993,21 +993,33 @@ def test_a_failure_with_the_dish_in_the_hand_lets_go_before_backing_out(tmp_path
 
 
 def test_after_a_failure_the_failed_objects_later_primitives_are_skipped(tmp_path):
-    """The bowl, then the outlet, then the bowl again: the bowl's first primitive failing,
-    the executor backs out and goes on with the outlet's, and the bowl's second is never
-    started (it was shown from where the failed one would have left the bowl); the outlet's
-    failing too, nothing is left and the arm stays where it is."""
+    """The bowl, then the outlet, then the bowl again: the bowl's first make contact
+    failing, the executor backs out and goes on with the outlet's, and the bowl's second is
+    never started (it was shown from where the failed one would have left the bowl); the
+    outlet's failing too, nothing is left and the arm stays where it is. A maintained
+    contact failing does not give its object up."""
     executor, context, hand, grasp = _two_objects_executor(tmp_path, 0.08)
     policy = executor._policy
     policy["primitives"].append({**policy["primitives"][0], "start": 4.0, "end": 5.0})
-    reaching = Progress(primitive=0, phase="reach", step=2)
-    p = executor._fail(context, reaching, 1.0, "motion_planning", "no proposal reaches it")
+    def fail(p: Progress, primitive: int, phase: str = "reach") -> Progress:
+        """Primitive `primitive` failing, reached from `p` (not while recovering)."""
+        return executor._fail(context, replace(p, primitive=primitive, phase=phase,
+                                               request=PlanRequest(label=phase)),
+                              1.0, "motion_planning", "no proposal reaches it")
+
+    p = fail(Progress(), 0)
     assert p.phase == "retreat" and p.primitive == 0 and p.given_up == ("bowl",)
-    p = executor._fail(context, replace(p, primitive=1, phase="reach"), 3.0,
-                       "motion_planning", "no proposal reaches it")
+    p = fail(p, 1)
     assert p.phase == "failed" and p.request.kind == "hold"
     assert p.given_up == ("bowl", "outlet") and len(p.failures) == 2
     assert p.failure.step == "make_contact bowl"
+    # a maintained contact failing, the object was touched and may have moved as shown:
+    # its later primitives still follow
+    policy["primitives"].insert(1, {**policy["primitives"][0], "type": "maintain_contact"})
+    p = fail(Progress(), 1, "follow")
+    assert p.phase == "retreat" and p.given_up == () and p.primitive == 1
+    p = fail(p, 2)
+    assert p.phase == "retreat" and p.given_up == ("outlet",) and p.primitive == 2
 
 
 def test_the_hand_lets_go_a_little_wider_than_what_it_closed_on(tmp_path):

@@ -344,7 +344,7 @@ class Progress:
     held: float = 0.0  # m: the hand's opening when it closed on the object (0: not closed)
     failure: Failure | None = None  # the first
     failures: tuple = ()  # all of them
-    given_up: tuple = ()  # the objects a primitive failed on: their later ones are skipped
+    given_up: tuple = ()  # objects whose make contact failed: their later ones are skipped
     log: tuple = ()  # (time, text)
 
     def logged(self, t: float, text: str) -> Progress:
@@ -426,14 +426,18 @@ class PolicyExecutor(LeafSystem):
     def _fail(self, context, p: Progress, t: float, kind: str, message: str) -> Progress:
         """Records the failure; then, if another object's primitives follow and the arm can
         get home, goes on with them (the rest of the task is still scored), else stops.
-        The failed object's own later primitives are skipped: they were shown from where
-        this one would have left it (a lever that was never turned on, pushed to turn it
-        off, drives the hand into the faucet: cup seed 3, stop 38)."""
+        Where a make contact failed, the object is as it was, never touched, and its own
+        later primitives are skipped: they were shown from where this one would have left it
+        (a lever that was never turned on, pushed to turn it off, drives the hand into the
+        faucet: cup seed 3, stop 38). Once touched, it may have moved as shown: a lever
+        turned on by the reach whose push then failed is turned off again (bowl seed 5,
+        stop 39)."""
         failure = Failure(kind, self._label(p.primitive), message)
-        obj = self.primitives[min(p.primitive, len(self.primitives) - 1)]["object"]
+        primitive = self.primitives[min(p.primitive, len(self.primitives) - 1)]
+        untouched = (primitive["object"],) if primitive["type"] == "make_contact" else ()
         p = replace(p.logged(t, f"failed ({kind}): {message}"),
                     failure=p.failure or failure, failures=(*p.failures, failure),
-                    given_up=tuple(dict.fromkeys((*p.given_up, obj))))
+                    given_up=tuple(dict.fromkeys((*p.given_up, *untouched))))
         following = [j for j in range(p.primitive + 1, len(self.primitives))
                      if self.primitives[j]["type"] == "make_contact"
                      and self.primitives[j]["object"] not in p.given_up]
