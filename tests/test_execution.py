@@ -633,7 +633,7 @@ def test_a_push_refused_from_the_contacts_first_configuration_is_tried_from_othe
         box_scene, monkeypatch):
     """After every pair, a push that reached its contact clear and could not push from
     there (its arm's branch left the push no way: fork and cup seed 3, stop 39) is planned
-    again from other configurations at the same contact (`_with_the_push`), and taken from
+    again from other configurations at the same contact (`_other_configuration`), and taken from
     one whose push is clear. Without those restarts it is refused."""
     import dishwash.manipulation.motion as motion
 

@@ -419,8 +419,12 @@ class PolicyExecutor(LeafSystem):
     def primitives(self) -> list[dict]:
         return self._policy["primitives"]
 
+    def _primitive(self, k: int) -> dict:
+        """Primitive k (the last one past the end)."""
+        return self.primitives[min(k, len(self.primitives) - 1)]
+
     def _label(self, k: int) -> str:
-        p = self.primitives[min(k, len(self.primitives) - 1)]
+        p = self._primitive(k)
         return f"{p['type']} {p['object']}"
 
     def _fail(self, context, p: Progress, t: float, kind: str, message: str) -> Progress:
@@ -433,7 +437,7 @@ class PolicyExecutor(LeafSystem):
         turned on by the reach whose push then failed is turned off again (bowl seed 5,
         stop 39)."""
         failure = Failure(kind, self._label(p.primitive), message)
-        primitive = self.primitives[min(p.primitive, len(self.primitives) - 1)]
+        primitive = self._primitive(p.primitive)
         untouched = (primitive["object"],) if primitive["type"] == "make_contact" else ()
         p = replace(p.logged(t, f"failed ({kind}): {message}"),
                     failure=p.failure or failure, failures=(*p.failures, failure),

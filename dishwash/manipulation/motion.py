@@ -43,7 +43,7 @@ FEASIBILITY_POSES = 6  # key poses of the maintained contact checked while choos
 MAX_TRIES = 60  # (proposal, grasp) pairs tried for one reach
 GRASPS_PER_PROPOSAL = 4  # the best grasps tried with each proposal
 # random starts for each push that reached its contact clear and could not push, after every
-# pair was tried (`_with_the_push`)
+# pair was tried (`_other_configuration`)
 PUSH_RESTARTS = 6
 MAX_JUMP = 0.5  # rad between successive IK answers of a carried path before RRT joins them
 FILL_DEPTH = 3  # halvings of a carried step whose joint segment collides (_fill_in)
@@ -260,10 +260,10 @@ def _plan_reach(request, proposals, models, rng) -> IkPlan:
             return plan
         if grasp.push and reasons[-1].startswith("carrying"):
             pushes.append((proposal, grasp))
-    # then the pushes that reached the lever clear and could not push it, their contact
-    # configuration chosen with the push (`_with_the_push`)
+    # then the pushes that reached the lever clear and could not push it, each from other
+    # configurations of the arm at the same contact (`_other_configuration`)
     for (proposal, grasp), _ in itertools.product(pushes, range(PUSH_RESTARTS)):
-        if (q := _with_the_push(request, proposal, grasp, models, rng)) is not None:
+        if (q := _other_configuration(request, proposal, grasp, models, rng)) is not None:
             tried += 1
             if plan := _try_pair(request, proposal, grasp, models, rng, tried, reasons, q):
                 return plan
@@ -278,7 +278,7 @@ def _carry_bodies(request) -> tuple:
     return tuple(b for b in _without_held(request.bodies) if b.name not in request.touching)
 
 
-def _with_the_push(request, proposal, grasp, models, rng) -> np.ndarray | None:
+def _other_configuration(request, proposal, grasp, models, rng) -> np.ndarray | None:
     """Another configuration of the arm at a push's contact: IK on the robot alone from a
     random start, None unless it is clear of the kitchen. From the step's start, the
     approach's IK finds the same one each time, and from there the arm's branch may leave
