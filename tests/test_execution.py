@@ -663,6 +663,42 @@ def test_a_push_refused_from_the_contacts_first_configuration_is_tried_from_othe
     assert "the push changes the arm's branch" in refused.failure
 
 
+def test_a_push_whose_step_between_clear_configurations_collides_is_refused(box_scene,
+                                                                            tmp_path,
+                                                                            monkeypatch):
+    """The reach checks a push between its configurations, as the follow does (bowl seeds 5
+    and 7, stop 39: each configuration clear, the step between two passed a finger 2 mm from
+    the faucet, and the follow refused what the reach had taken). Halfway through, the push
+    swings the arm 0.45 rad about its base; a block where the hand passes halfway (and where
+    every configuration reaching the tcp's halfway pose puts the hand) is met by no
+    configuration, and the push is refused; without it, it is taken."""
+    import dishwash.manipulation.motion as motion
+
+    X_WO, models, grasps, request, proposals = _cube_push(box_scene)
+    swings = []
+
+    def follow_ik(models, model, poses, q_start, rng, **kw):
+        q = np.repeat(np.asarray(q_start)[None], len(poses), axis=0)
+        q[len(q) // 2:, 0] += 0.45
+        swings.append(q[len(q) // 2 - 1:len(q) // 2 + 1])
+        return q, "", [model.X_WG(c) for c in q]
+
+    monkeypatch.setattr(motion, "_follow_ik", follow_ik)
+    taken = plan_ik(request, proposals, models, np.random.default_rng(0))
+    assert taken.failure is None and taken.carry
+    kinematic = models.get((), (), 0.0)
+    q_a, q_b = swings[0]
+    halfway = 0.5 * (kinematic.X_WG(q_a).translation() + kinematic.X_WG(q_b).translation())
+    block = _box_body(tmp_path, "block", [0.06] * 3, halfway)
+    blocked = replace(request, bodies=(*request.bodies, block))
+    model = models.get(blocked.bodies, blocked.touching, 0.0)
+    assert model.config_free(q_a) and model.config_free(q_b)
+    assert not model.path_free(np.array([q_a, q_b]))
+    refused = plan_ik(blocked, proposals, models, np.random.default_rng(0))
+    assert refused.failure is not None
+    assert "the push collides between its configurations" in refused.failure
+
+
 def test_a_carry_that_takes_the_held_object_through_the_kitchen_is_refused(box_scene,
                                                                              tmp_path):
     """Lifted and carried sideways over a block that only the cube's underside meets (the
