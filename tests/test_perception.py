@@ -355,6 +355,28 @@ def test_perceive_environment_views_keep_the_outlet(synthetic, observation):
     assert synthetic.distance("lever", kept).min() > 0.005
 
 
+def test_environment_views_keep_what_is_seen_past_an_objects_edge():
+    """Beside an object's mask, a pixel at about the object's depth is the object's (its
+    edge, its depth off) and is left out; one well behind it sees past the edge (the faucet's
+    column beside the lever's handle, cup seed 1, stop 39) and is kept."""
+    from dishwash.manipulation.perception import _environment_views
+    cam = CameraInfo("cam", 64, 48, np.array([[100.0, 0, 31.5], [0, 100, 23.5], [0, 0, 1]]),
+                     np.eye(4))
+    depth = np.full((48, 64), 1.0, np.float32)  # a wall
+    mask = np.zeros(depth.shape, bool)
+    mask[20:28, 20:28] = True
+    depth[mask] = 0.8  # the object, in front of it
+    depth[20:28, 18:20] = 0.81  # left of the mask: the object's edge
+    # right of the mask (columns 28 and 29): the wall behind it
+    views = {"cam": (np.zeros((*depth.shape, 3), np.uint8), depth)}
+    ((env, *_),) = _environment_views(views, [cam], {"cam": {"lever": mask}}, [],
+                                      lambda p: np.zeros(len(p), bool))
+    assert (env[mask] == 0).all()
+    assert (env[20:28, 18:20] == 0).all()
+    assert (env[20:28, 28:30] == 1.0).all()
+    assert (env[:, :16] == 1.0).all() and (env[:, 31:] == 1.0).all()
+
+
 def test_a_lever_on_its_hinge_keeps_only_its_turn_about_the_hinge():
     """A box-shaped handle's estimate turned 12 degrees about its long axis (as ICP did on
     lab seed 6) and 30 about the hinge: on the hinge, only the 30 remain, and the model's

@@ -32,6 +32,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import LeafSystem
 
+from dishwash.fileio import atomic_write
 from dishwash.learning.waypoints import interpolate
 from dishwash.manipulation.grasps import Grasp, grasps_at, push_contacts
 from dishwash.manipulation.messages import MeshBody, TimedTrajectory
@@ -40,6 +41,7 @@ from dishwash.manipulation.perception import (
     FIXTURES,
     IN_ENVIRONMENT,
     flatten_supports,
+    unseen_near,
 )
 from dishwash.manipulation.proposals import KeyPose
 from dishwash.vision.fusion import tsdf_fuse
@@ -338,7 +340,7 @@ class Progress:
     poses: dict = field(default_factory=dict)  # latched object poses
     previous: dict = field(default_factory=dict)  # last PoseEstimates
     environment: tuple = ()  # MeshBody of the reconstructed environment
-    survey: tuple = ()  # the first frames' environment views, before it is built
+    survey: tuple = ()  # the first frames' SceneObservations, before it is built
     grasp: Grasp | None = None
     carry: tuple = ()  # the carry the reach checked with the grasp (`IkPlan.carry`)
     held: float = 0.0  # m: the hand's opening when it closed on the object (0: not closed)
@@ -558,7 +560,7 @@ class PolicyExecutor(LeafSystem):
             # The frames of the survey, fused in a signed distance volume: each voxel
             # averages every camera's every frame, and a camera that sees through a voxel
             # clears it.
-            views = [v for frame in (*p.survey, scene.views) for v in frame]
+            views = [v for seen in (*p.survey, scene) for v in seen.views]
             cloud = environment_model(
                 flatten_supports(tsdf_fuse(views, scene.workspace, TSDF_VOXEL)), [])
             fixtures = [X.translation() for o, X in poses.items() if o in FIXTURES]
@@ -574,10 +576,20 @@ class PolicyExecutor(LeafSystem):
                                  keep_out=(fixture_points, FIXTURE_CLEARANCE),
                                  fine_grow=FIXTURE_GROWTH,
                                  support_boxes=set_down_boxes(self.primitives))
+            # and the space round the lever that no camera saw (`unseen_near`)
+            parts = [trimesh.load(f, force="mesh") for f in files.parts]
+            unseen = [part for o in poses if o in FIXTURES and o not in IN_ENVIRONMENT
+                      and o in self._meshes for part in unseen_near(
+                          [seen.depths for seen in (*p.survey, scene)],
+                          self._meshes[o].copy().apply_transform(poses[o].GetAsMatrix4()),
+                          parts)]
+            unseen_files = [self._work / f"unseen_part{i:02d}.obj" for i in range(len(unseen))]
+            for f, part in zip(unseen_files, unseen, strict=True):
+                atomic_write(f, trimesh.exchange.obj.export_obj(part))
             p = replace(p, survey=(), environment=(MeshBody("environment", tuple(
-                str(f) for f in files.parts), RigidTransform(), "world"),))
+                str(f) for f in [*files.parts, *unseen_files]), RigidTransform(), "world"),))
             p = p.logged(t, f"environment model from {len(cloud.cloud)} points: "
-                         f"{len(files.parts)} convex parts")
+                         f"{len(files.parts)} convex parts, {len(unseen)} unseen")
         return p.logged(t, "perceived " + ", ".join(
             f"{o} at {np.round(X.translation(), 3).tolist()}" for o, X in poses.items()))
 
@@ -587,7 +599,7 @@ class PolicyExecutor(LeafSystem):
         if phase == "start" and len(p.survey) < SURVEY_FRAMES - 1:
             # Still, the robot looks at the kitchen a few times (the noise of each frame
             # is its own) before it builds the environment model.
-            return replace(p, survey=(*p.survey, self._scene.Eval(context).views))
+            return replace(p, survey=(*p.survey, self._scene.Eval(context)))
         if phase == "retreat" or phase == "start":
             if phase == "retreat":
                 k += 1

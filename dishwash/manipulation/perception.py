@@ -26,6 +26,14 @@ from pydrake.systems.sensors import ImageDepth16U, ImageRgba8U
 from scipy.spatial import cKDTree
 
 from dishwash.recording.format import CameraInfo
+from dishwash.vision.carving import (
+    FAR,
+    hull_distance,
+    median_depth,
+    rendered_depth,
+    unseen_voxels,
+    voxel_parts,
+)
 from dishwash.vision.fusion import Cloud, Workspace, pixels_W
 from dishwash.vision.object_clouds import object_clouds
 from dishwash.vision.pose import PoseEstimate, estimate_pose
@@ -47,7 +55,15 @@ FIXTURES = ("lever", "outlet")
 IN_ENVIRONMENT = ("outlet",)
 FIXTURE_CLEARANCE = 0.012
 MASK_GROWTH = 2  # px
+BEHIND = 0.02  # m behind an object's depth that a pixel beside its mask sees past it
 MIN_POINTS = 30  # an object seen with fewer points is not seen
+# The space round a moving fixture (the lever) that no camera saw (`unseen_near`), in m:
+UNSEEN_MARGIN = 0.03  # round the fixture's bounds, the box it is looked for in
+UNSEEN_VOXEL = 0.004
+UNSEEN_CLEARANCE = 0.005  # left free round the fixture's hull
+UNSEEN_REACH = 0.008  # taken only this near the environment's parts
+UNSEEN_DEPTH_MARGIN = 0.01  # a median depth this near a voxel does not show it free
+UNSEEN_SAMPLES = 20000  # points on the fixture's surface, rendered into each view
 PRIOR_SLACK = 0.03  # fitness a pose near the prior may give up to a global estimate
 
 
@@ -156,6 +172,9 @@ class SceneObservation:
     # depth 0: the environment as this frame sees it, for fusing many frames (`tsdf_fuse`).
     views: tuple = ()
     workspace: Workspace = field(default_factory=Workspace)
+    # Each camera's (depth in m, K, X_WC) as it came (0 where there is none): what its rays
+    # show free (`unseen_near`).
+    depths: tuple = ()
 
 
 def perceive(views: dict[str, tuple[np.ndarray, np.ndarray]], cameras: list[CameraInfo],
@@ -202,20 +221,23 @@ def perceive(views: dict[str, tuple[np.ndarray, np.ndarray]], cameras: list[Came
             continue
         if name in poses:
             model = models[name]
-            cloud = Cloud.concatenate([cloud, Cloud(
-                poses[name].X_WO.multiply(model.points.T).T, model.colors)])
+            posed = Cloud(poses[name].X_WO.multiply(model.points.T).T, model.colors)
+            cloud = posed if name in FIXTURES else Cloud.concatenate([cloud, posed])
         if len(cloud):
             objects.append((cloud, FIXTURE_CLEARANCE if name in FIXTURES else OBJECT_CLEARANCE))
     views_env = _environment_views(views, cameras, masks, objects, robot_near)
-    return SceneObservation(time, poses, clouds, missing, views_env, workspace)
+    depths = tuple((np.where(np.isfinite(d), d, 0.0).astype(np.float32), cam.K, cam.X_WC)
+                   for cam in cameras for d in [views[cam.name][1]])
+    return SceneObservation(time, poses, clouds, missing, views_env, workspace, depths)
 
 
 def _environment_views(views: dict, cameras: list[CameraInfo], masks: dict, objects: list,
                        robot_near) -> tuple:
     """Each camera's depth without the pixels on the robot, in any object's segmentation
     mask but those IN_ENVIRONMENT (grown by MASK_GROWTH px: a pixel of the lever whose depth
-    came out 3 cm in front of it is still the lever's) or within each (object cloud,
-    clearance) of `objects`."""
+    came out 3 cm in front of it is still the lever's, while one BEHIND the nearest depth
+    in the mask round it sees past the object) or within each (object cloud, clearance)
+    of `objects`."""
     trees = [(cKDTree(cloud.points), clearance) for cloud, clearance in objects]
     grow = np.ones((2 * MASK_GROWTH + 1, 2 * MASK_GROWTH + 1), np.uint8)
     out = []
@@ -226,7 +248,15 @@ def _environment_views(views: dict, cameras: list[CameraInfo], masks: dict, obje
         for name, mask in masks[cam.name].items():
             if name not in IN_ENVIRONMENT:
                 segmented |= np.asarray(mask, bool).astype(np.uint8)
-        depth[cv2.dilate(segmented, grow).astype(bool)] = 0.0
+        # the ring grown round the masks, but for the pixels that see past an object's
+        # edge, well behind its depth there: the faucet's column beside the lever's handle
+        # (cup seed 1, stop 39: cut out with the ring, the column's face there was 1-2 cm
+        # inside the model, and the finger beside the lever met it)
+        inside = segmented.astype(bool)
+        ring = cv2.dilate(segmented, grow).astype(bool) & ~inside
+        near = cv2.erode(np.where(inside & (depth > 0), depth, FAR).astype(np.float32),
+                         grow)
+        depth[inside | (ring & (depth <= near + BEHIND))] = 0.0
         valid = depth > 0
         p = pixels_W(depth, cam.K, cam.X_WC, valid)
         drop = robot_near(p)
@@ -237,6 +267,40 @@ def _environment_views(views: dict, cameras: list[CameraInfo], masks: dict, obje
         flat[np.flatnonzero(valid.ravel())[drop]] = 0.0
         out.append((flat.reshape(depth.shape), cam.K, cam.X_WC, rgb))
     return tuple(out)
+
+
+def unseen_near(frames: list, fixture: trimesh.Trimesh, parts: list) -> list:
+    """Convex parts of the space round a fixture that moves (`fixture`, its mesh posed in
+    W) that no camera saw and no part of the environment (`parts`, convex meshes) holds.
+    `frames` are the depths of a still scene (`SceneObservation.depths`), the same cameras
+    in each. Each camera's ray shows free the space up to its median depth less
+    UNSEEN_DEPTH_MARGIN (the noise); where its pixel is the fixture's as posed, up to the
+    fixture's surface unless the depth shows something well in front of it. Of the space
+    none shows free, what is outside the parts and within UNSEEN_REACH of one is taken: a
+    face hidden beside faces seen. The handle of the lab's lever hides the column's face
+    beside it from every camera (cup seed 1, stop 39: that face was 1-2 cm inside the
+    reconstruction, and the finger pushing the lever beside the column met it)."""
+    samples, _ = trimesh.sample.sample_surface_even(fixture, UNSEEN_SAMPLES, seed=0)
+    free = []
+    for c in range(len(frames[0])):
+        _, K, X_WC = frames[0][c]
+        seen = median_depth([frame[c][0] for frame in frames])
+        posed = rendered_depth(samples, K, X_WC, seen.shape)
+        near = np.where(seen > 0, np.minimum(posed, seen + UNSEEN_DEPTH_MARGIN), posed)
+        free.append((np.where(posed > 0, near, np.maximum(seen - UNSEEN_DEPTH_MARGIN, 0.0)),
+                     K, X_WC))
+    lower, upper = fixture.bounds
+    centres = unseen_voxels(free, lower - UNSEEN_MARGIN, upper + UNSEEN_MARGIN, UNSEEN_VOXEL)
+    # clear of the fixture's hull (its model's surface has holes where it was not seen,
+    # and the true handle's inside is unseen: 4 mm off at its back, cup seed 1)
+    centres = centres[hull_distance(centres, fixture) > UNSEEN_CLEARANCE]
+    # outside the environment's parts, and near one: a face hidden beside the ones seen
+    # (space hidden far from any, as behind the handle where the finger pushes it on, is
+    # left free, as the demonstration showed it)
+    beyond = np.min([hull_distance(centres, part) for part in parts], axis=0) \
+        if parts else np.full(len(centres), np.inf)
+    centres = centres[(beyond > 0) & (beyond <= UNSEEN_REACH)]
+    return voxel_parts(centres, UNSEEN_VOXEL)
 
 
 def _pose(model: Cloud, cloud: Cloud, previous, prior) -> PoseEstimate:
