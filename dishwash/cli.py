@@ -41,10 +41,22 @@ def _diagrams(args) -> dict:
 def _bench(args) -> dict:
     from dishwash.bench import bench_learn, bench_station, station_once
 
+    if args.what == "run":
+        from dishwash.bench_trials import bench_run, parse_seeds
+
+        if not args.inputs:
+            raise ValueError("bench run needs a policy: dishwash bench run POLICY... --seeds 1-10")
+        run_args = ["--scenario", args.scenario]
+        for flag in ("dishes", "cameras", "width", "height"):
+            if getattr(args, flag) is not None:
+                run_args += [f"--{flag}", str(getattr(args, flag))]
+        return bench_run(policies=args.inputs, seeds=parse_seeds(args.seeds),
+                         out=Path(args.out), run_args=run_args, jobs=args.jobs,
+                         again=args.again)
     if args.what == "learn":
-        if not args.recording:
-            raise ValueError("bench learn needs a recording: dishwash bench learn REC")
-        return bench_learn(recording=args.recording, runs=args.runs, segmenter=args.segmenter,
+        if len(args.inputs) != 1:
+            raise ValueError("bench learn needs a recording (one): dishwash bench learn REC")
+        return bench_learn(recording=args.inputs[0], runs=args.runs, segmenter=args.segmenter,
                            frame_step=args.frame_step, profile=not args.no_profile)
     if args.once:
         return station_once(scenario_name=args.scenario, sim_seconds=args.sim_seconds,
@@ -210,6 +222,15 @@ def _summary(command: str, result: dict) -> str:
                 f"({result['demo_duration_s']:.1f} s of demonstration): "
                 f"{result['learn_wall_s_median']:.1f} s, ratio {result['ratio']:.2f} (median of "
                 f"{result['runs']} processes, {result['machine']}){stages}")
+    if "paper_row_1" in result:  # bench run
+        rows = "".join(
+            f"\n  {name}: {r['trials']} trials, "
+            + ", ".join(f"{c} {v:.2f}" for c, v in r["rates"].items())
+            + f"; {r['limit_violations']} limit violations; {r['with_kitchen_contact']} with a "
+            f"kitchen contact; median {r['wall_s_median']:.0f} s a trial"
+            for name, r in result["policies"].items())
+        return (f"ran {result['ran']} trials, {result['out']}/table.md ({result['machine']})"
+                + rows)
     if "realtime_rate_median" in result:
         return (f"station: {result['realtime_rate_median']:.2f}x real time (robot moving, no "
                 f"rendering), {result['camera_frames_per_s_median']:.1f} camera frames/s "
@@ -334,8 +355,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_diagrams)
     p = sub.add_parser("bench", help="benchmarks (whole-process medians)")
-    p.add_argument("what", choices=["station", "learn"])
-    p.add_argument("recording", nargs="?", help="bench learn: the recording to learn")
+    p.add_argument("what", choices=["station", "learn", "run"])
+    p.add_argument("inputs", nargs="*", metavar="PATH",
+                   help="bench learn: the recording to learn; bench run: the policies to run")
     p.add_argument("--segmenter", choices=["color", "label"], default="color")
     p.add_argument("--frame-step", type=int, default=1)
     p.add_argument("--no-profile", action="store_true",
@@ -344,6 +366,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=3)
     p.add_argument("--sim-seconds", type=float, default=10.0)
     p.add_argument("--frames", type=int, default=10)
+    p.add_argument("--seeds", default="1-10", help="bench run: the seeds, e.g. 1-10 or 1,3,5")
+    p.add_argument("--jobs", type=int, default=2, help="bench run: trials at a time")
+    p.add_argument("--out", default="bench-run", help="bench run: where the trials' results "
+                   "go; the ones already there are kept (see --again)")
+    p.add_argument("--again", action="store_true", help="bench run: run the kept trials again")
+    p.add_argument("--dishes", choices=["seen", "unseen"], help="bench run: as `run --dishes`")
+    p.add_argument("--cameras", type=int, help="bench run: as `run --cameras`")
+    p.add_argument("--width", type=int, help="bench run: as `run --width`")
+    p.add_argument("--height", type=int, help="bench run: as `run --height`")
     p.add_argument("--once", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_bench)
