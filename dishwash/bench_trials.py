@@ -18,6 +18,7 @@ from pathlib import Path
 
 from dishwash.bench import _machine
 from dishwash.fileio import atomic_write
+from dishwash.recording.script import TASKS
 from dishwash.world.tasks import COLUMNS
 
 # The paper's first row of Table I (seen scene, seen dishes, the same skill; 5 trials).
@@ -143,7 +144,8 @@ def _task(policy: str) -> str | None:
         task = json.loads(path.read_text()).get("task")
     except (OSError, ValueError, AttributeError):
         return None  # the trial itself reports what is wrong with it
-    return task if isinstance(task, str) else None
+    # the demonstration's description names its task ("... wash_bowl in the lab kitchen")
+    return next((t for t in TASKS if t in task), task) if isinstance(task, str) else None
 
 
 def bench_run(*, policies: list[str], seeds: list[int], out: Path, run_args: list[str],

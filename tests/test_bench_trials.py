@@ -50,7 +50,8 @@ def test_the_summary_counts_each_step_the_contacts_and_the_violations():
 def test_a_trial_that_cannot_start_is_a_failed_row_and_a_kept_trial_is_not_run_again(tmp_path):
     policy = tmp_path / "broken"
     policy.mkdir()
-    (policy / "policy.json").write_text(json.dumps({"schema": "dishwash-policy"}))
+    (policy / "policy.json").write_text(json.dumps({"schema": "dishwash-policy",
+                                                         "task": "a demo: wash_fork in the lab"}))
     out = tmp_path / "bench"
     summary = bench_run(policies=[str(policy)], seeds=[3], out=out,
                         run_args=["--scenario", "lab"], jobs=1)
@@ -60,7 +61,7 @@ def test_a_trial_that_cannot_start_is_a_failed_row_and_a_kept_trial_is_not_run_a
     assert kept["failure"]["kind"] == "other" and kept["failure"]["step"] == "load policy"
     assert "policy.json" in kept["failure"]["message"]
     assert summary["policies"]["broken"]["rates"]["All"] == 0.0
-    assert "| broken | 3 |" in (out / "table.md").read_text()
+    assert "| wash_fork | 3 |" in (out / "table.md").read_text()  # the task it names
     assert (out / "broken_s3.log").read_text()  # the trial's own log
     again = bench_run(policies=[str(policy)], seeds=[3], out=out,
                       run_args=["--scenario", "lab"], jobs=1)
