@@ -149,16 +149,18 @@ def _task(policy: str) -> str | None:
 
 
 def bench_run(*, policies: list[str], seeds: list[int], out: Path, run_args: list[str],
-              jobs: int = 2, again: bool = False) -> dict:
-    """Every (policy, seed) trial not yet in `out` (all of them with `again`), `jobs` at a
-    time; returns the summary of every trial in `out` for these policies and seeds."""
+              jobs: int = 2, again: bool = False, report: bool = False) -> dict:
+    """Every (policy, seed) trial not yet in `out` (all of them with `again`; none with
+    `report`), `jobs` at a time; returns the summary of every trial in `out` for these
+    policies and seeds."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     names = {p: Path(p).resolve().name for p in policies}
     if len(set(names.values())) < len(names):
         raise ValueError(f"bench run: two policies share a directory name: {sorted(names)}")
     trials = {(p, s): out / f"{names[p]}_s{s}.json" for p in policies for s in seeds}
-    todo = [(p, s) for (p, s), path in trials.items() if again or not path.exists()]
+    todo = [] if report else [(p, s) for (p, s), path in trials.items()
+                              if again or not path.exists()]
     results: dict[tuple[str, int], dict] = {}
 
     def load(path: Path) -> dict:
@@ -169,7 +171,7 @@ def bench_run(*, policies: list[str], seeds: list[int], out: Path, run_args: lis
                              "run with --again") from None
 
     for key, path in trials.items():
-        if key not in todo:
+        if key not in todo and path.exists():
             results[key] = load(path)
 
     lock = threading.Lock()

@@ -52,7 +52,7 @@ def _bench(args) -> dict:
                 run_args += [f"--{flag}", str(getattr(args, flag))]
         return bench_run(policies=args.inputs, seeds=parse_seeds(args.seeds),
                          out=Path(args.out), run_args=run_args, jobs=args.jobs,
-                         again=args.again)
+                         again=args.again, report=args.report)
     if args.what == "learn":
         if len(args.inputs) != 1:
             raise ValueError("bench learn needs a recording (one): dishwash bench learn REC")
@@ -371,6 +371,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="bench-run", help="bench run: where the trials' results "
                    "go; the ones already there are kept (see --again)")
     p.add_argument("--again", action="store_true", help="bench run: run the kept trials again")
+    p.add_argument("--report", action="store_true",
+                   help="bench run: run nothing; the tables of the trials kept in --out")
     p.add_argument("--dishes", choices=["seen", "unseen"], help="bench run: as `run --dishes`")
     p.add_argument("--cameras", type=int, help="bench run: as `run --cameras`")
     p.add_argument("--width", type=int, help="bench run: as `run --width`")

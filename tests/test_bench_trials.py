@@ -66,6 +66,9 @@ def test_a_trial_that_cannot_start_is_a_failed_row_and_a_kept_trial_is_not_run_a
     again = bench_run(policies=[str(policy)], seeds=[3], out=out,
                       run_args=["--scenario", "lab"], jobs=1)
     assert again["ran"] == 0 and again["policies"] == summary["policies"]
+    reported = bench_run(policies=[str(policy)], seeds=[3, 4], out=out, run_args=[],
+                         report=True)  # seed 4 was never run: not run now, not in the table
+    assert reported["ran"] == 0 and reported["policies"]["broken"]["seeds"] == [3]
 
 
 def test_a_kept_result_that_is_not_one_is_named(tmp_path):
