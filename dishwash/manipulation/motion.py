@@ -357,23 +357,22 @@ def _try_pair(request, proposal, grasp, models, rng, tried: int, reasons: list,
             # stop 30: the water never came on)
             reasons.append("carrying: the push changes the arm's branch")
             return None
+        # filled in as the follow fills it in, and checked along its segments as the
+        # follow checks it
+        q_in, air_in, wet_in, _, joined_in = _fill_in(
+            models, carry, reached, air, wet, times, q_carry, rng, joined=joined)
         if grasp.push:
-            # filled in and checked along its segments as the follow checks it (bowl
-            # seeds 5 and 7, stop 39: every configuration clear, the step between two
+            # (bowl seeds 5 and 7, stop 39: every configuration clear, the step between two
             # passed a finger 2 mm from the faucet, and the follow refused the push)
-            q_in, air_in, _, _, joined_in = _fill_in(
-                models, carry, reached, air, wet, times, q_carry, rng, joined=joined)
             pushing = models.get(request.bodies, request.touching, max(grasp.width, 0.0))
             if not _held_free(pushing, q_in, air_in, over_jumps=False, joined=joined_in):
                 reasons.append("carrying: the push collides between its configurations")
                 return None
-        # With the object in the hand, filled in as the follow fills it in, the
-        # carry must clear the kitchen too (fork seed 1, stop 18: the arm passed,
-        # the fork's model did not; the follow refused it after the pinch).
+        # With the object in the hand, the carry must clear the kitchen too (fork seed 1,
+        # stop 18: the arm passed, the fork's model did not; the follow refused it after
+        # the pinch).
         else:
             in_hand = (*carry_bodies, _in_hand(request, X_OG))
-            q_in, air_in, wet_in, _, joined_in = _fill_in(
-                models, carry, reached, air, wet, times, q_carry, rng, joined=joined)
             held = models.get(in_hand, (), max(grasp.width, 0.0))
             if not _held_free(held, q_in, air_in, over_jumps=False, joined=joined_in):
                 reasons.append("carrying: with the object in the hand, the carry "
