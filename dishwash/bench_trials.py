@@ -19,6 +19,7 @@ from pathlib import Path
 from dishwash.bench import _machine
 from dishwash.fileio import atomic_write
 from dishwash.recording.script import TASKS
+from dishwash.trial import failed_result
 from dishwash.world.tasks import COLUMNS
 
 # The paper's first row of Table I (seen scene, seen dishes, the same skill; 5 trials).
@@ -67,11 +68,8 @@ def trial_once(*, policy: str, seed: int, run_args: list[str], out: Path) -> dic
     try:
         result = json.loads(lines[-1])
     except (IndexError, json.JSONDecodeError):
-        result = {"success": {c: False for c in COLUMNS}, "limit_violations": 0,
-                  "kitchen_collisions": [], "sim_time": 0.0,
-                  "failure": {"kind": "other", "step": "process",
-                              "message": f"exit {done.returncode} without a result; see "
-                                         f"{log_path}"}}
+        result = failed_result("process", f"exit {done.returncode} without a result; see "
+                                          f"{log_path}")
     result.update(policy=policy, seed=seed, wall_s=round(wall, 1), commit=_commit(),
                   command=" ".join(command[1:]), returncode=done.returncode)
     atomic_write(out, json.dumps(result))
@@ -175,9 +173,10 @@ def bench_run(*, policies: list[str], seeds: list[int], out: Path, run_args: lis
             results[key] = load(path)
 
     lock = threading.Lock()
+    tasks = {p: _task(p) for p in policies}
 
     def write() -> dict:
-        done = [dict(r, policy=names[k[0]], task=_task(k[0]))
+        done = [dict(r, policy=names[k[0]], task=tasks[k[0]])
                 for k, r in sorted(results.items())]
         summary = summarize(done) if done else {"machine": _machine(), "policies": {}}
         summary["trials"] = {f"{t['policy']}_s{t['seed']}": t["failure"] for t in done}
