@@ -44,7 +44,7 @@ from dishwash.manipulation.perception import (
     unseen_near,
 )
 from dishwash.manipulation.proposals import KeyPose
-from dishwash.vision.fusion import tsdf_fuse
+from dishwash.vision.fusion import Workspace, tsdf_fuse, tsdf_surface
 from dishwash.vision.models import PLANNING_PARTS, build_meshes, environment_model
 from dishwash.world.fr3 import HAND_MAX_OPENING
 
@@ -55,6 +55,12 @@ TRIM = 0.015  # m: environment mesh faces farther than this from its cloud are n
 SURVEY_FRAMES = 5  # camera frames fused into the environment model
 TSDF_VOXEL = 0.01  # m
 FINE_MARGIN = 0.1  # m round the fixtures where the kitchen is decomposed finely
+# m: there, its surface is the fused volume's own at this voxel and truncation. Bowl seed 7
+# (stop 41): from the kitchen's Poisson surface, 32 % of the faucet's parts stood more than
+# 6 mm off the true faucet, 11 % more than 15 mm, and every lever push met them beside the
+# spout (52 grasps, 83 pairs tried); from this, 8 % and 1 %, the true faucet outside them by
+# 5 mm on 1 % of it (5 % before), and the first pair tried pushed the lever.
+FINE_VOXEL, FINE_TRUNCATION = 0.005, 0.015
 # m the faucet's parts (those in that box) are grown by. Seen from the front, its 22 mm column
 # comes out as a shell, cut back by the lever's keep-out: on cup seed 2 the true column and
 # spout stood up to 13 mm outside the reconstruction beside the lever and 21 mm at the back.
@@ -566,6 +572,9 @@ class PolicyExecutor(LeafSystem):
             fixtures = [X.translation() for o, X in poses.items() if o in FIXTURES]
             boxes = [(np.min(fixtures, axis=0) - FINE_MARGIN,
                       np.max(fixtures, axis=0) + FINE_MARGIN)] if fixtures else []
+            # round the fixtures, the fine volume's own surface (`tsdf_surface`)
+            fine = tsdf_surface(views, Workspace(*map(tuple, boxes[0])), FINE_VOXEL,
+                                FINE_TRUNCATION) if boxes else None
             # The fixtures that move (the lever), as posed: the hole they leave in the
             # kitchen's surface stays open (they are bodies of their own).
             fixture_points = np.vstack([np.zeros((0, 3))] + [
@@ -575,7 +584,8 @@ class PolicyExecutor(LeafSystem):
                                  fine_boxes=boxes,
                                  keep_out=(fixture_points, FIXTURE_CLEARANCE),
                                  fine_grow=FIXTURE_GROWTH,
-                                 support_boxes=set_down_boxes(self.primitives))
+                                 support_boxes=set_down_boxes(self.primitives),
+                                 fine_surface=fine)
             # and the space round the lever that no camera saw (`unseen_near`)
             parts = [trimesh.load(f, force="mesh") for f in files.parts]
             unseen = [part for o in poses if o in FIXTURES and o not in IN_ENVIRONMENT

@@ -254,6 +254,14 @@ def trim_unsupported(mesh: trimesh.Trimesh, cloud: Cloud, distance: float) -> tr
     return out
 
 
+def _in_boxes(points: np.ndarray, boxes) -> np.ndarray:
+    """Which points are inside one of the (lower, upper) boxes."""
+    mask = np.zeros(len(points), bool)
+    for lower, upper in boxes:
+        mask |= np.all((points >= lower) & (points <= upper), axis=1)
+    return mask
+
+
 def convex_parts_near(mesh: trimesh.Trimesh, boxes, settings: Decomposition,
                       fine: Decomposition, grow: float = 0.0, supports=(),
                       support: Decomposition = SUPPORT_PARTS) -> list[trimesh.Trimesh]:
@@ -265,17 +273,10 @@ def convex_parts_near(mesh: trimesh.Trimesh, boxes, settings: Decomposition,
     that the whole kitchen's would fill. The fine parts are then grown by `grow` (m; see
     `grown`); the supports' are not (the fingers reach into them)."""
     centres = mesh.triangles_center
-
-    def inside(box_list) -> np.ndarray:
-        mask = np.zeros(len(centres), bool)
-        for lower, upper in box_list:
-            mask |= np.all((centres >= lower) & (centres <= upper), axis=1)
-        return mask
-
-    taken = inside(boxes)
+    taken = _in_boxes(centres, boxes)
     groups = [(taken, fine, grow)]
     for box in supports:
-        faces = inside([box]) & ~taken
+        faces = _in_boxes(centres, [box]) & ~taken
         groups.append((faces, support, 0.0))
         taken = taken | faces
     groups.append((~taken, settings, 0.0))
@@ -312,18 +313,24 @@ def cut_out(mesh: trimesh.Trimesh, points: np.ndarray, distance: float) -> trime
 def build_meshes(model: Model, out: Path,
                  environment_parts: Decomposition = ENVIRONMENT_PARTS,
                  trim: float = 0.0, fine_boxes=(), keep_out=None,
-                 fine_grow: float = 0.0, support_boxes=()) -> ModelFiles:
+                 fine_grow: float = 0.0, support_boxes=(),
+                 fine_surface: trimesh.Trimesh | None = None) -> ModelFiles:
     """Poisson mesh, CoACD parts and the SDF of one model, written into `out`; for the
     environment, with `trim` > 0, the faces farther than that from its cloud removed
-    first, so are those within `keep_out` = (points, distance) of the points, the
-    faces in `fine_boxes` ((lower, upper) corners) are decomposed finely on their own, their
-    parts grown by `fine_grow` (m), and those in each of the `support_boxes` on its own
-    (`convex_parts_near`)."""
+    first, then, with a `fine_surface`, the faces in `fine_boxes` replaced by its faces
+    (`tsdf_surface`), then those within `keep_out` = (points, distance) of the points
+    removed; the faces in `fine_boxes` ((lower, upper) corners) are decomposed finely on
+    their own, their parts grown by `fine_grow` (m), and those in each of the
+    `support_boxes` on its own (`convex_parts_near`)."""
     if model.static:
         mesh = poisson_mesh(model.cloud, depth=8, normal_radius=0.03,
                             camera_side=np.array([0.0, 0.0, 3.0]))
         if trim > 0:
             mesh = trim_unsupported(mesh, model.cloud, trim)
+        if fine_surface is not None and len(fine_surface.faces):
+            outside = ~_in_boxes(mesh.triangles_center, fine_boxes)
+            mesh = trimesh.util.concatenate(
+                [mesh.submesh([np.flatnonzero(outside)], append=True), fine_surface])
         if keep_out is not None:
             mesh = cut_out(mesh, *keep_out)
         parts = (convex_parts_near(mesh, fine_boxes, environment_parts, FIXTURE_PARTS,
