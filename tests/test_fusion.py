@@ -21,6 +21,7 @@ from dishwash.vision.fusion import (
     fuse,
     pixels_W,
     tsdf_fuse,
+    tsdf_surface,
 )
 from dishwash.world.cameras import intrinsic_matrix, look_at
 
@@ -233,3 +234,22 @@ def test_tsdf_fusion_leaves_masked_pixels_out():
     assert len(fused) > 300
     centre = (np.abs(fused.points[:, 0]) < 0.1) & (np.abs(fused.points[:, 1]) < 0.05)
     assert not (centre & (np.abs(fused.points[:, 2] - BOX[2] / 2) < 0.004)).any()
+
+
+def test_the_tsdf_surface_lies_on_the_faces_seen_inside_its_box():
+    """Ten noisy frames (6 mm) of the two cameras: the fused volume's own mesh, in a box
+    round one corner of the box, lies within 3 mm of the box's faces at nine of ten
+    vertices (measured: 2.3 mm; from one frame of each camera, 4.7 mm), and has no face
+    whose centre is outside it."""
+    diagram, cams = _two_camera_box()
+    clean = _rendered_views(diagram, cams)
+    rng = np.random.default_rng(0)
+    frames = [(np.where(d > 0, d + rng.normal(0, 0.006, d.shape), 0.0).astype(np.float32),
+               K, X, rgb) for _ in range(10) for d, K, X, rgb in clean]
+    box = Workspace((0.0, -0.05, -0.1), (0.2, 0.15, 0.1))
+    mesh = tsdf_surface(frames, box, voxel=0.004, truncation=0.012)
+    assert len(mesh.faces) > 200
+    assert box.contains(mesh.triangles_center).all()
+    assert np.percentile(_distance_to_box_surface(mesh.vertices), 90) < 0.003
+    empty = tsdf_surface(frames, Workspace((1.0, 1.0, 1.0), (1.2, 1.2, 1.2)))
+    assert len(empty.faces) == 0

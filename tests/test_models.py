@@ -18,6 +18,7 @@ from dishwash.vision.models import (
     poisson_mesh,
     remove_outliers,
     smoothed,
+    spliced,
     write_model,
 )
 from dishwash.world.dishes import DISHES, profile_mesh
@@ -195,6 +196,24 @@ def test_the_fine_parts_are_grown_and_the_rest_kept():
     for a, b in zip(plain, thick, strict=True):  # outside the box: the very same parts
         if not np.all(np.abs(a.vertices.mean(axis=0)) < [0.1, 0.1, 0.3]):
             np.testing.assert_array_equal(a.vertices, b.vertices)
+
+
+def test_a_fine_surface_replaces_the_faces_in_its_box_and_only_those():
+    """Spliced in, the fine surface's faces stand where the mesh's in the box were; the
+    mesh's faces outside the box are kept as they are; an empty surface changes nothing."""
+    mesh = trimesh.creation.box((1.0, 0.6, 0.04))
+    mesh = mesh.subdivide().subdivide()
+    box = ((-0.1, -0.1, -0.1), (0.1, 0.1, 0.1))
+    surface = trimesh.creation.icosphere(2, 0.05)
+    out = spliced(mesh, surface, [box])
+    centres = out.triangles_center
+    inside = np.all((centres >= box[0]) & (centres <= box[1]), axis=1)
+    np.testing.assert_allclose(np.sort(np.linalg.norm(centres[inside], axis=1)),
+                               np.sort(np.linalg.norm(surface.triangles_center, axis=1)))
+    kept = ~np.all((mesh.triangles_center >= box[0]) & (mesh.triangles_center <= box[1]),
+                   axis=1)
+    assert (~inside).sum() == kept.sum() and kept.sum() < len(mesh.faces)
+    assert spliced(mesh, trimesh.Trimesh(), [box]) is mesh
 
 
 def test_a_support_box_keeps_the_racks_floor_under_its_rails():

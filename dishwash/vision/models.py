@@ -254,6 +254,16 @@ def trim_unsupported(mesh: trimesh.Trimesh, cloud: Cloud, distance: float) -> tr
     return out
 
 
+def spliced(mesh: trimesh.Trimesh, surface: trimesh.Trimesh, boxes) -> trimesh.Trimesh:
+    """The mesh with its faces in the (lower, upper) `boxes` (by their centres) replaced by
+    `surface`'s (`tsdf_surface`); the mesh as it is where `surface` has none."""
+    if not len(surface.faces):
+        return mesh
+    outside = np.flatnonzero(~_in_boxes(mesh.triangles_center, boxes))
+    kept = mesh.submesh([outside], append=True) if len(outside) else trimesh.Trimesh()
+    return trimesh.util.concatenate([kept, surface])
+
+
 def _in_boxes(points: np.ndarray, boxes) -> np.ndarray:
     """Which points are inside one of the (lower, upper) boxes."""
     mask = np.zeros(len(points), bool)
@@ -327,10 +337,8 @@ def build_meshes(model: Model, out: Path,
                             camera_side=np.array([0.0, 0.0, 3.0]))
         if trim > 0:
             mesh = trim_unsupported(mesh, model.cloud, trim)
-        if fine_surface is not None and len(fine_surface.faces):
-            outside = ~_in_boxes(mesh.triangles_center, fine_boxes)
-            mesh = trimesh.util.concatenate(
-                [mesh.submesh([np.flatnonzero(outside)], append=True), fine_surface])
+        if fine_surface is not None:
+            mesh = spliced(mesh, fine_surface, fine_boxes)
         if keep_out is not None:
             mesh = cut_out(mesh, *keep_out)
         parts = (convex_parts_near(mesh, fine_boxes, environment_parts, FIXTURE_PARTS,
