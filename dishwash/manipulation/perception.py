@@ -53,7 +53,13 @@ FIXTURES = ("lever", "outlet")
 # Fixtures that never move and get no planning body of their own: they stay in the
 # reconstructed environment (cut out of it, the spout was in no model, and the arm hit it).
 IN_ENVIRONMENT = ("outlet",)
-FIXTURE_CLEARANCE = 0.012
+# m of the scene round a posed fixture that moves (the lever) left out of the environment
+# views and cut out of its surface: the lever is a body of its own. Wider, the column's face
+# beside the lever went too: at 12 mm (bowl seed 1, stop 42) 9 % of the true column there
+# stood more than 2 mm outside every part, and the finger turning the water off pressed on it
+# (planned 3.8 mm clear, 1.6 mm inside the true column); at 6 mm, 3 %, and the lever's handle
+# is inside no part (its hub's foot is, which the lever's model does not hold).
+FIXTURE_CLEARANCE = 0.006
 MASK_GROWTH = 2  # px
 BEHIND = 0.02  # m behind an object's depth that a pixel beside its mask sees past it
 MIN_POINTS = 30  # an object seen with fewer points is not seen
