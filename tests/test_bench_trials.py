@@ -76,3 +76,14 @@ def test_a_kept_result_that_is_not_one_is_named(tmp_path):
     with pytest.raises(ValueError, match="p_s1.json: not a trial result"):
         bench_run(policies=[str(tmp_path / "p")], seeds=[1], out=tmp_path, run_args=[])
     assert main(["bench", "run", "--seeds", "1"]) == 2  # no policy: a message, not a traceback
+
+
+def test_the_policies_may_come_after_the_options(tmp_path, capsys):
+    """`dishwash bench run --report --out DIR POLICY`: the policy after the options is a
+    policy (argparse alone called it an unrecognized argument); an unknown option is still
+    refused."""
+    assert main(["bench", "run", "--report", "--out", str(tmp_path), "--seeds", "1",
+                 str(tmp_path / "p")]) == 0
+    assert (tmp_path / "table.md").exists()
+    with pytest.raises(SystemExit):
+        main(["bench", "run", "--out", str(tmp_path), str(tmp_path / "p"), "--nonsense"])
