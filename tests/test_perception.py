@@ -12,6 +12,8 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import ImageDepth16U, ImageRgba8U
 
 from dishwash.manipulation.perception import (
+    FIXTURE_CLEARANCE,
+    OBJECT_CLEARANCE,
     ROBOT_MARGIN,
     RobotGeometry,
     SceneObservation,
@@ -274,10 +276,12 @@ def _environment_points(observation) -> np.ndarray:
 
 
 def test_perceive_environment_is_the_rest(synthetic, observation):
+    """The environment views hold the table and none of the objects: nothing within each
+    one's clearance of it (less 2 mm, its pose's error), the outlet aside (the test below)."""
     points = _environment_points(observation)
     assert (np.abs(points[:, 2] - 0.9) < 0.005).sum() > 500  # the table top
-    for name in ("bowl", "lever"):  # the outlet stays (the test below)
-        assert synthetic.distance(name, points).min() > 0.01, name
+    for name, clearance in (("bowl", OBJECT_CLEARANCE), ("lever", FIXTURE_CLEARANCE)):
+        assert synthetic.distance(name, points).min() > clearance - 0.002, name
 
 
 def test_perceive_starts_from_the_priors(synthetic, models, observation):
@@ -352,7 +356,7 @@ def test_perceive_environment_views_keep_the_outlet(synthetic, observation):
     environment (cut out, the spout was in no model); the lever, a body, is left out."""
     kept = _environment_points(observation)
     assert (synthetic.distance("outlet", kept) < 0.003).sum() > 20
-    assert synthetic.distance("lever", kept).min() > 0.005
+    assert synthetic.distance("lever", kept).min() > FIXTURE_CLEARANCE - 0.002
 
 
 def test_environment_views_keep_what_is_seen_past_an_objects_edge():
