@@ -78,7 +78,7 @@ def test_a_kept_result_that_is_not_one_is_named(tmp_path):
     assert main(["bench", "run", "--seeds", "1"]) == 2  # no policy: a message, not a traceback
 
 
-def test_the_policies_may_come_after_the_options(tmp_path, capsys):
+def test_the_policies_may_come_after_the_options(tmp_path):
     """`dishwash bench run --report --out DIR POLICY`: the policy after the options is a
     policy (argparse alone called it an unrecognized argument); an unknown option is still
     refused."""

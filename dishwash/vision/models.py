@@ -27,7 +27,7 @@ from scipy import sparse
 from scipy.spatial import cKDTree
 
 from dishwash.fileio import atomic_write
-from dishwash.vision.fusion import Cloud
+from dishwash.vision.fusion import Cloud, Workspace
 
 
 def remove_outliers(cloud: Cloud, neighbours: int = 20, std_ratio: float = 2.0) -> Cloud:
@@ -268,7 +268,7 @@ def _in_boxes(points: np.ndarray, boxes) -> np.ndarray:
     """Which points are inside one of the (lower, upper) boxes."""
     mask = np.zeros(len(points), bool)
     for lower, upper in boxes:
-        mask |= np.all((points >= lower) & (points <= upper), axis=1)
+        mask |= Workspace(tuple(lower), tuple(upper)).contains(points)
     return mask
 
 
