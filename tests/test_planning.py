@@ -14,9 +14,12 @@ import pytest
 import trimesh
 from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.planning import RobotCollisionType
 
 from dishwash.manipulation.messages import MeshBody
+from dishwash.manipulation.motion import TRANSIT_MARGIN, transit
 from dishwash.manipulation.planning import (
+    Relaxed,
     pose_error,
     pose_error_about,
     rrt_connect,
@@ -24,7 +27,7 @@ from dishwash.manipulation.planning import (
     solve_ik,
     solve_ik_path,
 )
-from dishwash.manipulation.planning_model import build_planning_model, densify
+from dishwash.manipulation.planning_model import PLANNING_MARGIN, build_planning_model, densify
 from dishwash.world.fr3 import Q_READY, joint_limits, make_control_plant
 
 BASE = RigidTransform()
@@ -398,6 +401,67 @@ def test_rrt_connect_fails_when_the_goal_is_enclosed(parts_dir, free_model):
     path = rrt_connect(model, Q_LEFT, Q_READY, rng=np.random.default_rng(0),
                        max_iterations=300)
     assert path is None
+
+
+def kitchen_gap(model, q) -> float:
+    """m between the robot and the environment at q, beyond the model's padding (the
+    checker's clearance, without the robot's distances to itself)."""
+    clearance = model.checker.CalcRobotClearance(model.full_q(q), 0.5)
+    kinds = np.array([int(k) for k in clearance.collision_types()])
+    gaps = np.asarray(clearance.distances())[kinds == int(RobotCollisionType.kEnvironmentCollision)]
+    return float(gaps.min(initial=0.5))
+
+
+def test_relaxed_cuts_an_edge_where_it_leaves_the_ball_round_an_end():
+    a, b = np.zeros(7), np.r_[1.0, np.zeros(6)]
+    pieces = Relaxed((a,), 0.25).pieces(a, b)
+    assert [inside for *_, inside in pieces] == [True, False]
+    np.testing.assert_allclose(pieces[0][1], [0.25, 0, 0, 0, 0, 0, 0])
+    np.testing.assert_array_equal(pieces[-1][1], b)
+    both = Relaxed((a, b), 0.25).pieces(a, b)
+    assert [inside for *_, inside in both] == [True, False, True]
+    assert [inside for *_, inside in Relaxed().pieces(a, b)] == [False]
+    # an edge that passes by a ball, not from it
+    off = Relaxed((np.r_[0.5, 0.1, np.zeros(5)],), 0.2).pieces(a, b)
+    assert [inside for *_, inside in off] == [False, True, False]
+
+
+def test_a_transit_keeps_its_margin_from_the_kitchen(wall_model):
+    """Round the wall, the plain path keeps the planner's margin and the transit its own
+    (less the 1 mm the distance may dip between the 5 mm samples)."""
+    model = wall_model
+    plain = rrt_connect(model, Q_RIGHT, Q_LEFT, rng=np.random.default_rng(2))
+    path = transit(model, Q_RIGHT, Q_LEFT, np.random.default_rng(2))
+    assert_fine_path(model, path, Q_RIGHT, Q_LEFT)
+    gaps = [kitchen_gap(model, q) for q in densify(path, 0.005)]
+    assert min(gaps) >= PLANNING_MARGIN + TRANSIT_MARGIN - 0.001
+    assert min(kitchen_gap(model, q) for q in densify(plain, 0.005)) < TRANSIT_MARGIN
+
+
+def test_an_end_beside_the_kitchen_is_left_at_the_padding_only_near_it(wall_model):
+    """From a start 3 mm beside the wall, within the margin: the path keeps the model's
+    padding near it, and the whole margin once `step` (0.1 rad) away from it."""
+    model = wall_model
+    start = next(q for q in (Q_RIGHT + np.eye(7)[0] * a for a in np.linspace(0, 0.6, 121))
+                 if kitchen_gap(model, q) < 0.004)
+    assert 0.0 < kitchen_gap(model, start) < 0.004
+    path = transit(model, start, Q_LEFT, np.random.default_rng(0))
+    assert_fine_path(model, path, start, Q_LEFT)
+    samples = densify(path, 0.005)
+    far = [q for q in samples if np.linalg.norm(q - start) > 0.1]
+    assert min(kitchen_gap(model, q) for q in samples) > -0.001
+    assert min(kitchen_gap(model, q) for q in far) >= PLANNING_MARGIN + TRANSIT_MARGIN - 0.001
+
+
+def test_a_transit_falls_back_to_the_planners_margin(wall_model, monkeypatch):
+    """When no path keeps the transit's margin in its iterations (none here: it has none),
+    the path keeps the planner's."""
+    import dishwash.manipulation.motion as motion
+
+    monkeypatch.setattr(motion, "TRANSIT_ITERATIONS", 0)
+    path = transit(wall_model, Q_RIGHT, Q_LEFT, np.random.default_rng(2))
+    assert_fine_path(wall_model, path, Q_RIGHT, Q_LEFT)
+    assert min(kitchen_gap(wall_model, q) for q in densify(path, 0.005)) < TRANSIT_MARGIN
 
 
 def test_shortcut_straightens_a_detour(free_model):

@@ -494,6 +494,8 @@ class PolicyExecutor(LeafSystem):
         except Exception as e:  # a bug must end the run with a report, not a traceback
             logger.exception("executor step failed")
             new = self._fail(context, p, t, "other", f"{type(e).__name__}: {e}")
+        if new.step != p.step:  # the run's timeline: when each step starts
+            new = new.logged(t, f"step {new.step}: {new.request.kind} {new.request.label}")
         if new is not p:
             state.get_mutable_abstract_state(self._state).set_value(new)
 

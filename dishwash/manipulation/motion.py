@@ -88,6 +88,14 @@ SWEEP_TURN = 0.1
 # after the shake, planned again at 3 cm, kept the model 35 mm off the kitchen and the
 # true fork -4 to 7 mm; at 6 cm, 65 mm and 21-35 mm (README, stop 32)
 HELD_JOIN_MARGIN = 0.06
+# m more that a move with nothing in the hand (to a step's first configuration, and home)
+# keeps the robot from the kitchen where it can (`transit`). The FR3's joint PD lags its
+# command on such a move, where it goes as fast as its limits let it: bowl seed 2 (stop 42),
+# on its way home from the lever, 0.019 rad behind on joint 1, put a finger on the faucet
+# the command passed 7.6 mm from. TRANSIT_ITERATIONS: RRT-Connect's iterations at it,
+# before the move is planned at the planner's own margin.
+TRANSIT_MARGIN = 0.02
+TRANSIT_ITERATIONS = 1000
 
 
 @dataclass(frozen=True, eq=False)
@@ -789,7 +797,7 @@ def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) 
             path.append(first)
             checked = 1
         else:
-            link = rrt_connect(strict, request.q_start, first, rng=rng)
+            link = transit(strict, request.q_start, first, rng)
             if link is None:
                 return JointPath(**message,
                                  failure=f"motion planning: no path to {request.label}")
@@ -816,8 +824,8 @@ def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) 
                          f"under the stream again ({request.label})")
     if request.kind == "move" and request.q_goal is not None:
         # away from where the fingertips rested, with every padding as usual
-        home = rrt_connect(models.get(request.bodies, request.touching, opening), path[-1],
-                           request.q_goal, rng=rng)
+        home = transit(models.get(request.bodies, request.touching, opening), path[-1],
+                       request.q_goal, rng)
         if home is None:
             return JointPath(**message, failure="motion planning: no path home")
         path += list(home[1:])
@@ -833,6 +841,15 @@ def plan_path(request, plan: IkPlan, models: _Models, rng: np.random.Generator) 
         # off its support or on it: where the load offset learns the held object's weight
         message["air"] = np.array([plan.air[0]] * lead + list(plan.air[1:]), dtype=bool)
     return JointPath(**message, waypoints=np.asarray(path))
+
+
+def transit(model, q_a, q_b, rng: np.random.Generator) -> np.ndarray | None:
+    """An RRT-Connect path from q_a to q_b that keeps TRANSIT_MARGIN more from the kitchen
+    where one is found in TRANSIT_ITERATIONS, else one at the planner's own margin; None if
+    neither is found."""
+    path = rrt_connect(model, q_a, q_b, rng=rng, environment_margin=TRANSIT_MARGIN,
+                       max_iterations=TRANSIT_ITERATIONS)
+    return path if path is not None else rrt_connect(model, q_a, q_b, rng=rng)
 
 
 def _backs_out(model, q_a, q_b, step: float = 0.01) -> bool:

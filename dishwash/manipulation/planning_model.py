@@ -178,15 +178,17 @@ class PlanningModel:
         raise ValueError(f"no MeshBody named {name!r}; bodies: {self.body_names}")
 
     @contextmanager
-    def margin(self, margin: float, held: float = 0.0):
+    def margin(self, margin: float, held: float = 0.0, environment: float = 0.0):
         """Within the block, the checker's robot-environment and robot-robot paddings are
-        the model's plus `margin` (m) (0: the model's own, also inside another block), and
-        a held object's padding to the world bodies (but those `held_only`) is raised by
-        `held` (m) more; the previous paddings are restored on exit."""
+        the model's plus `margin` (m) (0: the model's own, also inside another block), the
+        robot-environment ones (the fingers' too) raised by `environment` (m) more, and a
+        held object's padding to the world bodies (but those `held_only`) by `held` (m)
+        more; the previous paddings are restored on exit."""
         saved = np.array(self.checker.GetPaddingMatrix(), copy=True)
-        self.checker.SetPaddingAllRobotEnvironmentPairs(self.padding + margin)
+        self.checker.SetPaddingAllRobotEnvironmentPairs(self.padding + margin + environment)
         self.checker.SetPaddingAllRobotRobotPairs(SELF_PADDING + margin)
-        self._set_finger_padding(margin)
+        self._set_finger_padding(margin + environment)
+        margin += environment
         if held:
             world = [self.body(n) for n in self.body_names.get("world", ())
                      if n not in self.held_only]
