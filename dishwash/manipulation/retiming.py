@@ -53,7 +53,12 @@ UNIFORM_GRIDS = (100, 200, 400)
 SPLIT_DEPTH = 8
 #: The fraction of the limits Toppra plans to.
 MARGIN = 0.95
-TRACKING_ERROR = 0.02  # rad a joint may lag its command (see tracking_acceleration_limits)
+#: rad a joint may lag its command (see tracking_acceleration_limits). The PD arm rings after
+#: a move (Polymetis' gains are underdamped) and its inertia changes with the configuration:
+#: set for 0.02 rad, fork seed 1's first reach (stop 43) lagged up to 0.049 rad on joint 1
+#: and 0.058 on joint 4, and a finger met the faucet beside the lever; set for 0.008, 0.016
+#: and 0.022, and it did not.
+TRACKING_ERROR = 0.008
 #: How long a path that does not move is held (one 1 kHz tick), unless min_duration is longer.
 HOLD_DURATION = 1e-3
 _JUMP_TOLERANCE = 1e-6  # relative jump of a derivative at a break that counts
