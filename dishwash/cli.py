@@ -322,7 +322,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=None, help="default: the scenario's")
     p.add_argument("--height", type=int, default=None, help="default: the scenario's")
     p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
-                   help="simulated seconds before the run is stopped (default 300)")
+                   help="simulated seconds before the run is stopped (default 450)")
     p.add_argument("--html", default=None, help="write a Meshcat replay of the run here")
     p.add_argument("--progress", action="store_true", help="a progress bar even when piped")
     p.add_argument("--json", action="store_true")

@@ -42,7 +42,9 @@ from dishwash.world.tasks import COLUMNS, TaskMonitor, task_for
 
 logger = logging.getLogger(__name__)
 
-TIME_LIMIT = 300.0  # s of simulated time (a finished bowl trial took up to 248 at stop 15)
+# s of simulated time: a finished fork trial took 256 at stop 43, with the retimer's
+# tracking error 0.008 rad (200 at 0.02)
+TIME_LIMIT = 450.0
 CHECK_PERIOD = 0.5  # s between checks whether the executor is done
 
 
