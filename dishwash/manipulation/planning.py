@@ -528,7 +528,8 @@ def shortcut(model: PlanningModel, path, rng: np.random.Generator, iterations: i
     """Random shortcutting: `iterations` times, pick two random points along the path (by arc
     length) on different segments and replace the stretch between them by the straight edge
     if it is free: `model.edge_free` and, with `check_step`, a sample every check_step rad
-    (at whatever margin the caller has set; at the model's padding within `relaxed`'s balls). Keeps the end points exactly; returns a new (K, 7) array."""
+    (at whatever margin the caller has set; at the model's padding within `relaxed`'s
+    balls). Keeps the end points exactly; returns a new (K, 7) array."""
     path = np.atleast_2d(np.array(path, dtype=float))
     end = path[-1].copy()
     for _ in range(iterations):
