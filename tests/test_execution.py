@@ -914,19 +914,18 @@ def test_a_retreat_backs_out_at_retreat_speed_then_goes_home_as_fast_as_it_may()
     plant, fr3, _ = make_control_plant()
     limits = dict(velocity_limits=joint_limits(plant, fr3)["velocity"],
                   acceleration_limits=tracking_acceleration_limits())
-    # (at the FR3's own accelerations, a time-optimal back-out is far quicker; at the
-    # tracking limits, still a little)
     fast = dict(limits, acceleration_limits=ACCELERATION_LIMIT)
+    # the back-out alone: at least `out`, where time-optimal it is quicker: by far at the
+    # FR3's own accelerations, a little at the tracking limits
+    back = [replace(path, waypoints=path.waypoints[:2], pace=p) for p in (path.pace[:2], None)]
+    for each, quicker in ((limits, 0.99), (fast, 0.7)):
+        assert retime_joint_path(back[0], **each).duration >= out * 0.999
+        assert retime_joint_path(back[1], **each).duration < quicker * out
+    # the whole move, paced and not (at the FR3's own accelerations)
     for each in (limits, fast):
         timed = retime_joint_path(path, **each)
         unpaced = retime_joint_path(replace(path, pace=None), **each)
         assert timed.failure is None and unpaced.failure is None
-        # the back-out alone: at least `out`, where time-optimal it is quicker
-        back = [replace(path, waypoints=path.waypoints[:2], pace=p)
-                for p in (path.pace[:2], None)]
-        assert retime_joint_path(back[0], **each).duration >= out * 0.999
-        assert retime_joint_path(back[1], **each).duration < (0.99 if each is limits
-                                                              else 0.7) * out
     assert timed.duration - unpaced.duration > 0.25 * out
 
 

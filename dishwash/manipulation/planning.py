@@ -314,6 +314,8 @@ class Relaxed:
     def pieces(self, q_a: np.ndarray, q_b: np.ndarray) -> list[tuple]:
         """The edge q_a-q_b cut where it enters or leaves a ball round an end:
         [(start, end, relaxed)] in order."""
+        if not self.ends:  # most edges: one piece, checked with the margin
+            return [(q_a, q_b, False)]
         d = q_b - q_a
         dd = float(d @ d)
         cuts = {0.0, 1.0}

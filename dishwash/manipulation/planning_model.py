@@ -185,17 +185,17 @@ class PlanningModel:
         held object's padding to the world bodies (but those `held_only`) by `held` (m)
         more; the previous paddings are restored on exit."""
         saved = np.array(self.checker.GetPaddingMatrix(), copy=True)
-        self.checker.SetPaddingAllRobotEnvironmentPairs(self.padding + margin + environment)
+        kitchen = margin + environment  # m more between the robot and the environment
+        self.checker.SetPaddingAllRobotEnvironmentPairs(self.padding + kitchen)
         self.checker.SetPaddingAllRobotRobotPairs(SELF_PADDING + margin)
-        self._set_finger_padding(margin + environment)
-        margin += environment
+        self._set_finger_padding(kitchen)
         if held:
             world = [self.body(n) for n in self.body_names.get("world", ())
                      if n not in self.held_only]
             for name in self.body_names.get("hand", ()):
                 for body in world:
                     self.checker.SetPaddingBetween(self.body(name), body,
-                                                   self.padding + margin + held)
+                                                   self.padding + kitchen + held)
         try:
             yield self
         finally:
