@@ -7,6 +7,7 @@ from dishwash.world.dishes import DISHES, bowl_capacity
 from dishwash.world.kitchens import KITCHENS
 from dishwash.world.station import make_sim_station
 from dishwash.world.tasks import (
+    BESIDE_FLAT,
     TaskMonitor,
     TaskProgress,
     TaskSpec,
@@ -107,6 +108,36 @@ def test_kitchen_collisions_leave_out_the_lever_and_fingers_at_the_dishs_foot():
         ("fr3_hand", "counter"), ("fr3_link5", "sink")}
 
 
+def test_kitchen_collisions_leave_out_fingers_on_a_support_beside_a_flat_dish():
+    """A fork is pinched from the counter with the fingertips pressed on it before they
+    close on it, and its fingertips meet the rack's wires before it lands there: a finger
+    on the counter or the rack within BESIDE_FLAT of the fork's length is not counted; one
+    farther off is, as is one beside a bowl, the hand there, or a finger on the faucet."""
+    fork = DISHES["orange_fork"]
+    X_WO = {"fork": RigidTransform(RollPitchYaw(0, 0, 0.5), [0.2, -0.4, LAB.counter_height])}
+
+    def touching(finger_xy, *parts, body="fr3_leftfinger"):
+        c = {body: set(parts), "fork": {"counter"}}
+        return WorldState(X_WO=X_WO, contacts=c, fingers={
+            "fr3_leftfinger": np.array([*finger_xy, LAB.counter_height + 0.06]),
+            "fr3_rightfinger": np.array([0.2, -0.4, LAB.counter_height + 0.06])})
+
+    near = [0.2 + fork.radius + BESIDE_FLAT - 0.005, -0.4]
+    far = [0.2 + fork.radius + BESIDE_FLAT + 0.005, -0.4]
+    assert kitchen_collisions(touching(near, "counter"), "fork", fork) == set()
+    assert kitchen_collisions(touching(near, "rack"), "fork", fork) == set()
+    assert kitchen_collisions(touching(far, "counter"), "fork", fork) == {
+        ("fr3_leftfinger", "counter")}
+    assert kitchen_collisions(touching(near, "counter", "faucet"), "fork", fork) == {
+        ("fr3_leftfinger", "faucet")}
+    assert kitchen_collisions(touching(near, "counter"), "fork", BOWL) == {
+        ("fr3_leftfinger", "counter")}
+    assert kitchen_collisions(touching(near, "counter"), "fork") == {
+        ("fr3_leftfinger", "counter")}
+    hand = touching(near, "counter", body="fr3_hand")
+    assert kitchen_collisions(hand, "fork", fork) == {("fr3_hand", "counter")}
+
+
 def test_monitor_in_a_diagram():
     """Nothing happens in an idle station: every check is false."""
     from pydrake.systems.framework import DiagramBuilder
@@ -131,3 +162,8 @@ def test_monitor_in_a_diagram():
     np.testing.assert_allclose(dish["xyz"][:2], placement.xyz[:2], atol=0.01)
     assert dish["tilt_deg"] < 5.0 and dish["water_l"] == 0.0
     assert dish["dirt_left"] == DISHES[placement.dish].dirt_count
+    # the fingers' origins, for `beside_flat`: either side of the hand, as far apart as
+    # the hand is open
+    state = station.GetOutputPort("world_state").Eval(station.GetMyContextFromRoot(context))
+    left, right = (state.fingers[f] for f in sorted(FINGERS))
+    assert np.linalg.norm(left - right) == pytest.approx(state.hand_opening, abs=1e-6)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
+import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
@@ -24,9 +25,8 @@ from dishwash.world.assembly import dish_pose
 from dishwash.world.dishes import DishSpec, bowl_capacity
 from dishwash.world.kitchens import KitchenSpec
 from dishwash.world.washing import tilt
-from dishwash.world.world_state import WorldState
+from dishwash.world.world_state import FINGERS, WorldState
 
-FINGERS = ("fr3_leftfinger", "fr3_rightfinger")
 LIFT_CLEARANCE = 0.03  # m above where it rested
 AT_REST_SPEED = 0.02  # m/s
 UPRIGHT_TILT = math.radians(25.0)
@@ -46,6 +46,9 @@ class TaskSpec:
 
 KITCHEN_PARTS = ("counter", "sink", "faucet", "outlet", "rack", "lever")
 HAND_PARTS = ("fr3_hand", *FINGERS)
+SUPPORTS = ("counter", "rack")  # what a dish is picked from and set down in
+FLAT_HEIGHT = 0.02  # m: a dish lower than this is flat (a fork)
+BESIDE_FLAT = 0.03  # m beyond a flat dish's half length where a finger may rest on a support
 
 
 @dataclass(frozen=True)
@@ -56,12 +59,15 @@ class TaskProgress:
     collisions: tuple = ()  # (time, robot body, kitchen part): first unintended touches
 
 
-def kitchen_collisions(state: WorldState, dish: str | None = None) -> set[tuple[str, str]]:
+def kitchen_collisions(state: WorldState, dish: str | None = None,
+                       spec: DishSpec | None = None) -> set[tuple[str, str]]:
     """The robot touching the kitchen where it is not meant to: any arm link or the hand
-    on any kitchen part, except the hand and fingers on the faucet lever, and a finger on
-    the part the `dish` stands on while that finger touches the dish too (at its foot: a
-    flat dish is pinched from the counter with the fingertips on it, and let go of where
-    it stands in the rack)."""
+    on any kitchen part, except
+    - the hand and fingers on the faucet lever;
+    - a finger on the part the `dish` stands on while that finger touches the dish too (at
+      its foot);
+    - a finger on the counter or the rack beside the `dish` when it is flat (`spec`, a
+      fork: `beside_flat`)."""
     stands_on = state.contacts.get(dish, set()) if dish is not None else set()
     out = set()
     for body, touching in state.contacts.items():
@@ -72,8 +78,24 @@ def kitchen_collisions(state: WorldState, dish: str | None = None) -> set[tuple[
                 continue
             if body in FINGERS and part in stands_on and dish in touching:
                 continue
+            if part in SUPPORTS and beside_flat(state, body, dish, spec):
+                continue
             out.add((body, part))
     return out
+
+
+def beside_flat(state: WorldState, finger: str, dish: str | None,
+                spec: DishSpec | None) -> bool:
+    """Whether `finger` stands, seen from above, within BESIDE_FLAT of the flat `dish`'s
+    length (its origin no farther than half its length plus BESIDE_FLAT, level, from the
+    dish's). A flat dish is pinched from the counter with the fingertips pressed on it,
+    from before the fingers close, as the demonstrator's were; set down in the rack, the
+    fingertips, reaching below it, may meet the wires before it does."""
+    if (spec is None or spec.height >= FLAT_HEIGHT or finger not in state.fingers
+            or dish not in state.X_WO):
+        return False
+    level = state.fingers[finger][:2] - state.X_WO[dish].translation()[:2]
+    return float(np.hypot(*level)) <= spec.radius + BESIDE_FLAT
 
 
 def held_by_both_fingers(state: WorldState, dish: str) -> bool:
@@ -86,7 +108,7 @@ def update_progress(progress: TaskProgress, state: WorldState, task: TaskSpec) -
     lifted = state.X_WO[task.dish].translation()[2] > task.rest_z + LIFT_CLEARANCE
     seen = {(a, b) for _, a, b in progress.collisions}
     new = tuple((round(state.time, 3), a, b)
-                for a, b in sorted(kitchen_collisions(state, task.dish))
+                for a, b in sorted(kitchen_collisions(state, task.dish, task.spec))
                 if (a, b) not in seen)
     return replace(
         progress,
