@@ -111,16 +111,16 @@ def test_kitchen_collisions_leave_out_the_lever_and_fingers_at_the_dishs_foot():
 def test_kitchen_collisions_leave_out_fingers_on_a_support_beside_a_flat_dish():
     """A fork is pinched from the counter with the fingertips pressed on it before they
     close on it, and its fingertips meet the rack's wires before it lands there: a finger
-    on the counter or the rack within BESIDE_FLAT of the fork's length is not counted; one
-    farther off is, as is one beside a bowl, the hand there, or a finger on the faucet."""
+    on the counter or the rack while the hand's pads are within BESIDE_FLAT of the fork's
+    length is not counted; one with them farther off is, as is one beside a bowl, the hand
+    there, or a finger on the faucet."""
     fork = DISHES["orange_fork"]
     X_WO = {"fork": RigidTransform(RollPitchYaw(0, 0, 0.5), [0.2, -0.4, LAB.counter_height])}
 
-    def touching(finger_xy, *parts, body="fr3_leftfinger"):
+    def touching(tcp_xy, *parts, body="fr3_leftfinger"):
         c = {body: set(parts), "fork": {"counter"}}
-        return WorldState(X_WO=X_WO, contacts=c, fingers={
-            "fr3_leftfinger": np.array([*finger_xy, LAB.counter_height + 0.06]),
-            "fr3_rightfinger": np.array([0.2, -0.4, LAB.counter_height + 0.06])})
+        return WorldState(X_WO=X_WO, contacts=c,
+                          tcp=np.array([*tcp_xy, LAB.counter_height + 0.01]))
 
     near = [0.2 + fork.radius + BESIDE_FLAT - 0.005, -0.4]
     far = [0.2 + fork.radius + BESIDE_FLAT + 0.005, -0.4]
@@ -162,8 +162,9 @@ def test_monitor_in_a_diagram():
     np.testing.assert_allclose(dish["xyz"][:2], placement.xyz[:2], atol=0.01)
     assert dish["tilt_deg"] < 5.0 and dish["water_l"] == 0.0
     assert dish["dirt_left"] == DISHES[placement.dish].dirt_count
-    # the fingers' origins, for `beside_flat`: either side of the hand, as far apart as
-    # the hand is open
+    # the hand's tcp, for `beside_flat`: between the fingers, where the hand model puts it
     state = station.GetOutputPort("world_state").Eval(station.GetMyContextFromRoot(context))
-    left, right = (state.fingers[f] for f in sorted(FINGERS))
-    assert np.linalg.norm(left - right) == pytest.approx(state.hand_opening, abs=1e-6)
+    plant = station.plant()
+    plant_context = plant.GetMyContextFromRoot(context)
+    X_WT = plant.GetFrameByName("tcp").CalcPoseInWorld(plant_context)
+    np.testing.assert_allclose(state.tcp, X_WT.translation(), atol=1e-9)

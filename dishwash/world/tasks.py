@@ -25,8 +25,9 @@ from dishwash.world.assembly import dish_pose
 from dishwash.world.dishes import DishSpec, bowl_capacity
 from dishwash.world.kitchens import KitchenSpec
 from dishwash.world.washing import tilt
-from dishwash.world.world_state import FINGERS, WorldState
+from dishwash.world.world_state import WorldState
 
+FINGERS = ("fr3_leftfinger", "fr3_rightfinger")
 LIFT_CLEARANCE = 0.03  # m above where it rested
 AT_REST_SPEED = 0.02  # m/s
 UPRIGHT_TILT = math.radians(25.0)
@@ -86,15 +87,16 @@ def kitchen_collisions(state: WorldState, dish: str | None = None,
 
 def beside_flat(state: WorldState, finger: str, dish: str | None,
                 spec: DishSpec | None) -> bool:
-    """Whether `finger` stands, seen from above, within BESIDE_FLAT of the flat `dish`'s
-    length (its origin no farther than half its length plus BESIDE_FLAT, level, from the
-    dish's). A flat dish is pinched from the counter with the fingertips pressed on it,
-    from before the fingers close, as the demonstrator's were; set down in the rack, the
-    fingertips, reaching below it, may meet the wires before it does."""
-    if (spec is None or spec.height >= FLAT_HEIGHT or finger not in state.fingers
-            or dish not in state.X_WO):
+    """Whether `finger` is one of the hand's, and the hand's pads (its tcp) are, seen from
+    above, within BESIDE_FLAT of the flat `dish`'s length: no farther than half its length
+    plus BESIDE_FLAT, level, from its origin. A flat dish is pinched from the counter with
+    the fingertips pressed on it, from before the fingers close, as the demonstrator's
+    were; set down in the rack, the fingertips, reaching below it, may meet the wires
+    before it does."""
+    if (spec is None or spec.height >= FLAT_HEIGHT or finger not in FINGERS
+            or state.tcp is None or dish not in state.X_WO):
         return False
-    level = state.fingers[finger][:2] - state.X_WO[dish].translation()[:2]
+    level = state.tcp[:2] - state.X_WO[dish].translation()[:2]
     return float(np.hypot(*level)) <= spec.radius + BESIDE_FLAT
 
 

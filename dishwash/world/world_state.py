@@ -16,8 +16,6 @@ from pydrake.systems.framework import LeafSystem
 
 from dishwash.world.washing import WashState
 
-FINGERS = ("fr3_leftfinger", "fr3_rightfinger")
-
 
 @dataclass
 class WorldState:
@@ -32,7 +30,7 @@ class WorldState:
     X_WO: dict[str, RigidTransform] = field(default_factory=dict)  # dish poses
     speed: dict[str, float] = field(default_factory=dict)  # dish |v| (m/s)
     contacts: dict[str, set[str]] = field(default_factory=dict)  # body -> bodies it touches
-    fingers: dict[str, np.ndarray] = field(default_factory=dict)  # finger -> its origin (W)
+    tcp: np.ndarray | None = None  # where the hand's pads close (its "tcp" frame), in W
     dirt_left: dict[str, int] = field(default_factory=dict)
     water: dict[str, float] = field(default_factory=dict)  # m^3 in each dish
 
@@ -76,7 +74,8 @@ class WorldStateReporter(LeafSystem):
         self._plant = plant
         self._fr3, self._hand = fr3, hand
         self._dishes = {n: int(plant.GetBodyByName(n).index()) for n in dish_names}
-        self._fingers = {n: int(plant.GetBodyByName(n, hand).index()) for n in FINGERS}
+        tcp = plant.GetFrameByName("tcp", hand)
+        self._tcp_body, self._X_BT = int(tcp.body().index()), tcp.GetFixedPoseInBodyFrame()
         self._lever = plant.GetJointByName("lever_joint")
         self._state_port = self.DeclareVectorInputPort(
             "plant_state", plant.num_multibody_states())
@@ -111,7 +110,7 @@ class WorldStateReporter(LeafSystem):
             speed={n: float(np.linalg.norm(velocities[i].translational()))
                    for n, i in self._dishes.items()},
             contacts=contact_sets(plant, self._contact_port.Eval(context)),
-            fingers={n: poses[i].translation() for n, i in self._fingers.items()},
+            tcp=poses[self._tcp_body].multiply(self._X_BT).translation(),
             dirt_left={n: int((~w.washed).sum()) for n, w in wash.dishes.items()},
             water={n: w.water for n, w in wash.dishes.items()},
         ))
