@@ -70,6 +70,7 @@ def kitchen_collisions(state: WorldState, dish: str | None = None,
     - a finger on the counter or the rack beside the `dish` when it is flat (`spec`, a
       fork: `beside_flat`)."""
     stands_on = state.contacts.get(dish, set()) if dish is not None else set()
+    beside = beside_flat(state, dish, spec)
     out = set()
     for body, touching in state.contacts.items():
         if not body.startswith("fr3_"):
@@ -79,22 +80,20 @@ def kitchen_collisions(state: WorldState, dish: str | None = None,
                 continue
             if body in FINGERS and part in stands_on and dish in touching:
                 continue
-            if part in SUPPORTS and beside_flat(state, body, dish, spec):
+            if body in FINGERS and part in SUPPORTS and beside:
                 continue
             out.add((body, part))
     return out
 
 
-def beside_flat(state: WorldState, finger: str, dish: str | None,
-                spec: DishSpec | None) -> bool:
-    """Whether `finger` is one of the hand's, and the hand's pads (its tcp) are, seen from
-    above, within BESIDE_FLAT of the flat `dish`'s length: no farther than half its length
-    plus BESIDE_FLAT, level, from its origin. A flat dish is pinched from the counter with
-    the fingertips pressed on it, from before the fingers close, as the demonstrator's
-    were; set down in the rack, the fingertips, reaching below it, may meet the wires
-    before it does."""
-    if (spec is None or spec.height >= FLAT_HEIGHT or finger not in FINGERS
-            or state.tcp is None or dish not in state.X_WO):
+def beside_flat(state: WorldState, dish: str | None, spec: DishSpec | None) -> bool:
+    """Whether the hand's pads (its tcp) are, seen from above, within BESIDE_FLAT of the
+    flat `dish`'s length: no farther than half its length plus BESIDE_FLAT, level, from its
+    origin. A flat dish is pinched from the counter with the fingertips pressed on it, from
+    before the fingers close, as the demonstrator's were; set down in the rack, the
+    fingertips, reaching below it, may meet the wires before it does."""
+    if (spec is None or spec.height >= FLAT_HEIGHT or state.tcp is None
+            or dish not in state.X_WO):
         return False
     level = state.tcp[:2] - state.X_WO[dish].translation()[:2]
     return float(np.hypot(*level)) <= spec.radius + BESIDE_FLAT
