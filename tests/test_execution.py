@@ -18,8 +18,10 @@ from dishwash.manipulation.execution import (
     Progress,
     _symmetric_match,
     about_one_axis,
+    hinge_turn,
     object_trajectory,
     push_direction,
+    push_turn,
 )
 from dishwash.manipulation.grasps import grasps_at
 from dishwash.manipulation.messages import MeshBody, TimedTrajectory
@@ -176,6 +178,74 @@ def test_a_hinged_objects_turns_are_about_one_axis():
             1.15 * X.rotation().ToAngleAxis().angle(), rel=1e-6)
     still = [RigidTransform([0.1, 0, 0])] * 3
     assert all(X.IsExactlyEqualTo(still[0]) for X in about_one_axis(still))
+
+
+def _lever(angle: float, X_W: RigidTransform | None = None) -> RigidTransform:
+    """A lever on a hinge about y, tipped `angle` from its rest, on a faucet at X_W."""
+    tipped = RigidTransform(RotationMatrix.MakeYRotation(-angle), [0.5, 0, 1.0])
+    return tipped if X_W is None else X_W.multiply(tipped)
+
+
+def _push(angles: list[float]) -> dict:
+    waypoints = [{"time": 1.0 + 0.5 * k, "X_WO": _m(_lever(a))}
+                 for k, a in enumerate(angles)]
+    return {"type": "maintain_contact", "object": "lever", "start": 1.0,
+            "end": waypoints[-1]["time"], "parameters": {
+                "X_WO_start": waypoints[0]["X_WO"], "X_WO_end": waypoints[-1]["X_WO"],
+                "waypoints": waypoints}}
+
+
+def test_a_push_back_to_its_rest_ends_at_the_rest_of_this_scene():
+    """The demonstration turned the lever on (0 to 0.6) and off again; its tracking has the
+    turn-off start 0.03 late and end 0.05 past the rest. Here, on a faucet turned 90
+    degrees, the lever is latched 0.56 from where it was first perceived: the push off
+    ends there, not at the shown turn (nor 15 % past it, into the stop); the push on goes
+    on past its shown turn."""
+    axis = np.array([0.0, -1.0, 0.0])
+    rest_demo = _lever(0.0)
+    here = RigidTransform(RotationMatrix.MakeZRotation(np.pi / 2), [0.1, 0.2, 0.0])
+    rest_now, start_now = _lever(0.0, here), _lever(0.56, here)
+    off = _push([0.63, 0.3, -0.05])
+    shown = [RigidTransform(np.asarray(w["X_WO"])) for w in off["parameters"]["waypoints"]]
+    assert push_turn(shown, start_now, (rest_now, rest_demo)) == pytest.approx(0.56 / 0.68)
+    refs = {"environment": RigidTransform()}
+    poses = object_trajectory(off, start_now, refs, refs, "none", hinged=True,
+                              rest=(rest_now, rest_demo))
+    assert hinge_turn(rest_now, poses[-1].X_WO, axis) == pytest.approx(0.0, abs=1e-9)
+    assert hinge_turn(rest_now, poses[0].X_WO, axis) == pytest.approx(0.56)
+    on = [_lever(a) for a in (0.0, 0.3, 0.61)]
+    assert push_turn(on, rest_now, (rest_now, rest_demo)) == 1.15
+    assert push_turn(shown, start_now, None) == 1.15  # never perceived before: as shown
+
+
+def test_a_levers_push_ends_where_it_was_first_perceived(tmp_path):
+    """The executor keeps each object's first perceived pose through later perceptions,
+    and a push of the lever back to its rest ends there."""
+    from dishwash.vision.pose import PoseEstimate
+    mesh = trimesh.creation.box([0.02, 0.04, 0.1])
+    mesh.export(tmp_path / "lever.obj")
+    model = {"sdf": "lever.obj", "visual": "lever.obj", "parts": ["lever.obj"]}
+    make = {"type": "make_contact", "object": "lever", "start": 0.0, "end": 1.0,
+            "parameters": {"X_WO_start": _m(_lever(0.0)),
+                           "contact_locations_O": [[0.01, 0, 0.08]]}}
+    on, off = _push([0.0, 0.3, 0.6]), _push([0.6, 0.3, 0.0])
+    policy = {"objects": {"lever": {"prompt": "the red lever", "model": model,
+                                    "symmetry": "none", "X_WO_model": _m(_lever(0.0))}},
+              "primitives": [make, on, {**make, "start": 3.0, "end": 4.0}, off]}
+    executor = PolicyExecutor(policy, tmp_path, q_home=Q_READY, work_dir=tmp_path / "work")
+    context = executor.CreateDefaultContext()
+    scene = executor.GetInputPort("scene")
+    p = Progress(environment=("built",))
+    for angle in (0.02, 0.57):  # first perceived near the rest, then turned on
+        scene.FixValue(context, SceneObservation(
+            0.0, poses={"lever": PoseEstimate(_lever(angle), 0.9, 0.002, False)}))
+        p = executor._perceive(context, p, 0.0)
+    assert hinge_turn(p.first["lever"], _lever(0.02), [0, -1, 0]) == pytest.approx(0.0)
+    assert hinge_turn(p.poses["lever"], _lever(0.57), [0, -1, 0]) == pytest.approx(0.0)
+    end = executor._trajectory(p, off, p.poses["lever"])[-1].X_WO
+    assert hinge_turn(_lever(0.02), end, [0, -1, 0]) == pytest.approx(0.0, abs=1e-9)
+    end = executor._trajectory(p, on, p.first["lever"])[-1].X_WO
+    assert hinge_turn(_lever(0.02), end, [0, -1, 0]) == pytest.approx(0.6 * 1.15)
 
 
 @pytest.fixture(scope="module")

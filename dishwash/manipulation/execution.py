@@ -12,7 +12,9 @@ The object trajectory of a maintained contact is the demonstration's (its key po
 carried into this scene by the reference objects it touched there: from the object's own
 latched start pose, through the water outlet while the water touches it, to the
 environment where it is set down (the outlet by its position only); between two
-references the object is blended in time between the poses each gives.
+references the object is blended in time between the poses each gives. A pushed lever
+turns about its hinge, a little further than shown, except back to its rest: there the
+push ends where the lever was first perceived.
 The state (current primitive and step, latched poses, the reconstructed scene, the chosen
 grasp, a failure) is abstract and changes only in discrete events, so everything between
 this system and the FrankaPdCommand is computed once per step.
@@ -79,6 +81,9 @@ SETTLE_TIMEOUT = 3.0  # s after a motion's end
 GRASPS_PER_LOCATION = 12
 PUSHES_PER_LOCATION = 52  # push contacts tried per location (`grasps._varied` orders them)
 PUSH_FURTHER = 1.15  # of the demonstrated turn of a pushed lever
+# A push returns a hinged object to its rest when the demonstration's ends nearer the rest
+# than this fraction of the way from its start (`push_turn`)
+RETURNS = 0.5
 MIN_OPENING = 0.003  # m: a hand closed further than this holds nothing
 # m the hand opens wider than what it holds to let go (each finger 6 mm clear of it), not
 # as wide as it came in: cup seeds 3, 4, 5 and 9 (stop 21) let go of a pinch of the wall by
@@ -176,6 +181,33 @@ def about_one_axis(poses: list[RigidTransform], scale: float = 1.0) -> list[Rigi
                            X.translation()) for v, X in zip(vectors, poses, strict=True)]
 
 
+def hinge_turn(X_from: RigidTransform, X_to: RigidTransform, axis: np.ndarray) -> float:
+    """The turn (rad) from X_from to X_to about `axis` (in X_from's frame)."""
+    aa = X_from.rotation().InvertAndCompose(X_to.rotation()).ToAngleAxis()
+    return float(aa.angle() * aa.axis() @ axis)
+
+
+def push_turn(shown: list[RigidTransform], X_start_now: RigidTransform,
+              rest: tuple | None) -> float:
+    """How many times its demonstrated turn (the key poses `shown`) a push turns a hinged
+    object from `X_start_now`, its latched pose. `PUSH_FURTHER` (pushed a little further
+    than shown: the soft arm ends short of its command), except a push that returns the
+    object to its rest, `rest` = (its pose before anything turned it in this scene, in the
+    demonstration): that one ends at its rest in this scene. Pushed past it, the lever
+    went on into its stop and the finger met the faucet (bowl seed 6, fork seeds 3 and 6,
+    stop 44); and the tracked turn-off of the demonstration is up to 0.09 rad more than the
+    turn-on, its own ends being off by that much."""
+    axis = hinge_axis(shown)
+    if axis is None or rest is None:
+        return PUSH_FURTHER
+    X_rest_now, X_rest_demo = rest
+    turned = hinge_turn(shown[0], shown[-1], axis)
+    to_rest = hinge_turn(shown[0], X_rest_demo, axis)
+    if abs(turned) < 1e-3 or abs(turned - to_rest) > RETURNS * abs(to_rest):
+        return PUSH_FURTHER
+    return hinge_turn(X_start_now, X_rest_now, axis) / turned
+
+
 def _turns(poses: list[RigidTransform]) -> np.ndarray:
     """The rotation vector of each pose's turn from the first (in the first's frame)."""
     R0 = poses[0].rotation()
@@ -200,20 +232,22 @@ def _principal(vectors: np.ndarray) -> np.ndarray | None:
 
 
 def object_trajectory(primitive: dict, X_WO_now: RigidTransform, references_now: dict,
-                      references_demo: dict, symmetry: str, hinged: bool = False
-                      ) -> list[KeyPose]:
+                      references_demo: dict, symmetry: str, hinged: bool = False,
+                      rest: tuple | None = None) -> list[KeyPose]:
     """The maintained contact's key poses carried into this scene (see the module
     docstring); the first is the object's latched pose itself. A `hinged` object's turns
-    are about one axis (`about_one_axis`)."""
+    are about one axis (`about_one_axis`), by `push_turn` of the demonstrated ones; `rest`
+    is its pose before anything turned it, (in this scene, in the demonstration)."""
     params = primitive["parameters"]
     start = float(primitive["start"])
     demo = [(float(w["time"]), matrix(w["X_WO"])) for w in params.get("waypoints", [])]
     if not demo:
         demo = [(start, matrix(params["X_WO_start"])), (float(primitive["end"]),
                                                         matrix(params["X_WO_end"]))]
-    if hinged:  # pushed a little further than shown: the soft arm ends short of its command
-        demo = list(zip([t for t, _ in demo], about_one_axis([X for _, X in demo],
-                                                             PUSH_FURTHER), strict=True))
+    if hinged:
+        shown = [X for _, X in demo]
+        demo = list(zip([t for t, _ in demo], about_one_axis(
+            shown, push_turn(shown, X_WO_now, rest)), strict=True))
     X_demo0 = demo[0][1]
     X_now0 = _symmetric_match(X_WO_now, X_demo0) if symmetry == "z" else X_WO_now
     anchors = _anchors(params, X_now0, X_demo0, references_now, references_demo)
@@ -344,6 +378,7 @@ class Progress:
     step: int = 0
     request: PlanRequest = field(default_factory=PlanRequest)
     poses: dict = field(default_factory=dict)  # latched object poses
+    first: dict = field(default_factory=dict)  # each object's pose when first perceived
     previous: dict = field(default_factory=dict)  # last PoseEstimates
     environment: tuple = ()  # MeshBody of the reconstructed environment
     survey: tuple = ()  # the first frames' SceneObservations, before it is built
@@ -563,7 +598,7 @@ class PolicyExecutor(LeafSystem):
             return self._fail(context, p, t, "pose_estimation", "; ".join(missing.values()))
         poses = {**{o: X for o, X in p.poses.items() if o in IN_ENVIRONMENT},
                  **{o: e.X_WO for o, e in scene.poses.items()}}
-        p = replace(p, poses=poses, previous=dict(scene.poses))
+        p = replace(p, poses=poses, previous=dict(scene.poses), first={**poses, **p.first})
         if not p.environment:
             # The frames of the survey, fused in a signed distance volume: each voxel
             # averages every camera's every frame, and a camera that sees through a voxel
@@ -722,8 +757,7 @@ class PolicyExecutor(LeafSystem):
         if not grasps:
             return self._fail(context, p, t, "grasp", f"no antipodal, collision-free grasp on the "
                               f"{obj}'s mesh at its contact locations")
-        follow = object_trajectory(maintain, X_WO, self._refs_now(p), self._demo_refs,
-                                   symmetry, hinged=not holds_object(obj)) if maintain else []
+        follow = self._trajectory(p, maintain, X_WO) if maintain else []
         # One frame for the whole primitive: the latched pose (turned, for a symmetric
         # object, to the demonstration's angle about its axis).
         X_ref = follow[0].X_WO if follow else X_WO
@@ -754,6 +788,19 @@ class PolicyExecutor(LeafSystem):
         return MeshBody("stream", (str(part),), RigidTransform(p.poses["outlet"].translation()),
                         "world", held_only=True)
 
+    def _trajectory(self, p: Progress, maintain: dict, X_WO: RigidTransform) -> list[KeyPose]:
+        """The maintained contact's key poses from the object's latched pose X_WO
+        (`object_trajectory`); a pushed object's rest is where it was first perceived here
+        and where it was before the demonstration's first contact with it."""
+        obj = maintain["object"]
+        hinged = not holds_object(obj)
+        first = next(q for q in self.primitives if q["object"] == obj)
+        rest = (p.first[obj], matrix(first["parameters"]["X_WO_start"])) \
+            if hinged and obj in p.first else None
+        return object_trajectory(maintain, X_WO, self._refs_now(p), self._demo_refs,
+                                 self._policy["objects"][obj]["symmetry"], hinged=hinged,
+                                 rest=rest)
+
     def _refs_now(self, p: Progress) -> dict:
         refs = {"environment": RigidTransform()}
         if "outlet" in p.poses:
@@ -774,8 +821,7 @@ class PolicyExecutor(LeafSystem):
         # turned it about a symmetry axis already: the proposer offers a follow no turns;
         # the IK may still turn a symmetric object about its axis).
         symmetry = self._policy["objects"][obj]["symmetry"]
-        poses = object_trajectory(prim, p.poses[obj], self._refs_now(p), self._demo_refs,
-                                  symmetry, hinged=not holds_object(obj))
+        poses = self._trajectory(p, prim, p.poses[obj])
         request = self._request(
             p, t, q_start, kind="follow", poses=tuple(poses), symmetry=symmetry,
             grasps=(grasp,), bodies=self._bodies(
