@@ -199,8 +199,8 @@ def test_a_push_back_to_its_rest_ends_at_the_rest_of_this_scene():
     """The demonstration turned the lever on (0 to 0.6) and off again; its tracking has the
     turn-off start 0.03 late and end 0.05 past the rest. Here, on a faucet turned 90
     degrees, the lever is latched 0.56 from where it was first perceived: the push off
-    ends there, not at the shown turn (nor 15 % past it, into the stop); the push on goes
-    on past its shown turn."""
+    ends there, not at the shown turn (nor 15 % past it, into the stop), and latched 0.75
+    from it, at the shown turn; the push on goes on past its shown turn."""
     axis = np.array([0.0, -1.0, 0.0])
     rest_demo = _lever(0.0)
     here = RigidTransform(RotationMatrix.MakeZRotation(np.pi / 2), [0.1, 0.2, 0.0])
@@ -216,6 +216,8 @@ def test_a_push_back_to_its_rest_ends_at_the_rest_of_this_scene():
     on = [_lever(a) for a in (0.0, 0.3, 0.61)]
     assert push_turn(on, rest_now, (rest_now, rest_demo)) == 1.15
     assert push_turn(shown, start_now, None) == 1.15  # never perceived before: as shown
+    further = _lever(0.75, here)  # its rest is further than shown: as shown
+    assert push_turn(shown, further, (rest_now, rest_demo)) == 1.0
 
 
 def test_a_levers_push_ends_where_it_was_first_perceived(tmp_path):

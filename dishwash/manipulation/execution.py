@@ -14,7 +14,7 @@ latched start pose, through the water outlet while the water touches it, to the
 environment where it is set down (the outlet by its position only); between two
 references the object is blended in time between the poses each gives. A pushed lever
 turns about its hinge, a little further than shown, except back to its rest: there the
-push ends where the lever was first perceived.
+push ends where the lever was first perceived, never further than shown.
 The state (current primitive and step, latched poses, the reconstructed scene, the chosen
 grasp, a failure) is abstract and changes only in discrete events, so everything between
 this system and the FrankaPdCommand is computed once per step.
@@ -193,10 +193,11 @@ def push_turn(shown: list[RigidTransform], X_start_now: RigidTransform,
     object from `X_start_now`, its latched pose. `PUSH_FURTHER` (pushed a little further
     than shown: the soft arm ends short of its command), except a push that returns the
     object to its rest, `rest` = (its pose before anything turned it in this scene, in the
-    demonstration): that one ends at its rest in this scene. Pushed past it, the lever
-    went on into its stop and the finger met the faucet (bowl seed 6, fork seeds 3 and 6,
-    stop 44); and the tracked turn-off of the demonstration is up to 0.09 rad more than the
-    turn-on, its own ends being off by that much."""
+    demonstration): that one ends at its rest in this scene, or sooner if that is further
+    than shown. Pushed past the rest, the lever went on into its stop and the finger met
+    the faucet (bowl seed 6, fork seeds 3 and 6, stop 44); the demonstration's tracked
+    turn-off is up to 0.09 rad more than the turn-on, its own ends being off by that much;
+    and the lever perceived on bowl seed 6 had turned 0.056 rad more than it had."""
     axis = hinge_axis(shown)
     if axis is None or rest is None:
         return PUSH_FURTHER
@@ -205,7 +206,7 @@ def push_turn(shown: list[RigidTransform], X_start_now: RigidTransform,
     to_rest = hinge_turn(shown[0], X_rest_demo, axis)
     if abs(turned) < 1e-3 or abs(turned - to_rest) > RETURNS * abs(to_rest):
         return PUSH_FURTHER
-    return hinge_turn(X_start_now, X_rest_now, axis) / turned
+    return min(hinge_turn(X_start_now, X_rest_now, axis) / turned, 1.0)
 
 
 def _turns(poses: list[RigidTransform]) -> np.ndarray:
