@@ -183,8 +183,7 @@ def about_one_axis(poses: list[RigidTransform], scale: float = 1.0) -> list[Rigi
 
 def hinge_turn(X_from: RigidTransform, X_to: RigidTransform, axis: np.ndarray) -> float:
     """The turn (rad) from X_from to X_to about `axis` (in X_from's frame)."""
-    aa = X_from.rotation().InvertAndCompose(X_to.rotation()).ToAngleAxis()
-    return float(aa.angle() * aa.axis() @ axis)
+    return float(_turn(X_from, X_to) @ axis)
 
 
 def push_turn(shown: list[RigidTransform], X_start_now: RigidTransform,
@@ -209,14 +208,15 @@ def push_turn(shown: list[RigidTransform], X_start_now: RigidTransform,
     return min(hinge_turn(X_start_now, X_rest_now, axis) / turned, 1.0)
 
 
+def _turn(X_from: RigidTransform, X_to: RigidTransform) -> np.ndarray:
+    """The rotation vector of the turn from X_from to X_to (in X_from's frame)."""
+    aa = X_from.rotation().InvertAndCompose(X_to.rotation()).ToAngleAxis()
+    return aa.angle() * aa.axis()
+
+
 def _turns(poses: list[RigidTransform]) -> np.ndarray:
     """The rotation vector of each pose's turn from the first (in the first's frame)."""
-    R0 = poses[0].rotation()
-    vectors = []
-    for X in poses:
-        aa = R0.InvertAndCompose(X.rotation()).ToAngleAxis()
-        vectors.append(aa.angle() * aa.axis())
-    return np.asarray(vectors)
+    return np.asarray([_turn(poses[0], X) for X in poses])
 
 
 def hinge_axis(poses: list[RigidTransform]) -> np.ndarray | None:
