@@ -191,3 +191,25 @@ def test_meta_checks(tmp_path, recording):
     (out / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(RecordingError, match="meta.json: field 'timestamps' has 2 entries"):
         open_recording(out)
+
+
+def test_frames_read_ahead_are_the_frames(recording):
+    from dishwash.vision.player import FramesAhead
+
+    out, cams, frames = recording
+    rec = open_recording(out)
+    ahead = FramesAhead(rec)
+    for i in (0, 2, 3, 1, 1, 0):  # a step of 2, the last frame, back, the same again
+        for c in ("cam_a", "cam_b"):
+            np.testing.assert_array_equal(ahead.read("rgb", c, i), frames[i][c][0])
+            np.testing.assert_array_equal(ahead.read("depth", c, i), rec.read_depth(c, i))
+    # a damaged frame read ahead but never asked for raises nothing; asked for, it is named
+    (out / "cam_b" / "rgb" / "000003.png").write_bytes(b"not a png")
+    ahead = FramesAhead(rec)
+    ahead.read("rgb", "cam_a", 1)
+    ahead.read("rgb", "cam_a", 2)  # reads 3 ahead
+    ahead.read("rgb", "cam_a", 0)
+    with pytest.raises(RecordingError, match=re.escape("000003.png: not a PNG")):
+        ahead.read("rgb", "cam_b", 3)
+    with pytest.raises(IndexError):
+        ahead.read("rgb", "cam_a", 4)

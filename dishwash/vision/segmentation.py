@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import re
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -83,6 +84,7 @@ class ColorSegmenter:
     min_area_fraction: float = 0.0002
     name: str = "color"
     is_oracle: bool = False
+    thread_safe = True  # no state: SegmenterSystem segments its cameras on two threads
 
     def segment(self, rgb: np.ndarray, prompt: str, *, camera: str = "", frame: int = 0):
         hsv = cv2.cvtColor(np.ascontiguousarray(rgb[:, :, :3]), cv2.COLOR_RGB2HSV)
@@ -253,12 +255,15 @@ class SegmenterSystem(LeafSystem):
         - masks
 
     `masks` is {camera: {object: bool mask}}; with the label oracle each mask set also
-    carries `"oracle": True`.
+    carries `"oracle": True`. A segmenter marked `thread_safe` segments the cameras on two
+    threads.
     """
 
     def __init__(self, segmenter: Segmenter, cameras: list[str], prompts: dict[str, str]):
         super().__init__()
         self._segmenter, self._cameras, self._prompts = segmenter, cameras, prompts
+        self._pool = ThreadPoolExecutor(2, thread_name_prefix="segmenter") \
+            if getattr(segmenter, "thread_safe", False) and len(cameras) > 1 else None
         self._rgb = {c: self.DeclareAbstractInputPort(f"{c}.rgb_image",
                                                       AbstractValue.Make(ImageRgba8U()))
                      for c in cameras}
@@ -267,14 +272,17 @@ class SegmenterSystem(LeafSystem):
 
     def _calc(self, context, output) -> None:
         frame = int(self._frame.Eval(context)[0])
-        out = {}
         many = getattr(self._segmenter, "segment_many", None)
-        for cam in self._cameras:
-            rgb = self._rgb[cam].Eval(context).data
+        rgbs = {cam: self._rgb[cam].Eval(context).data for cam in self._cameras}
+
+        def masks(cam: str) -> dict:
             if many is not None:
-                out[cam] = many(rgb, self._prompts, camera=cam, frame=frame)
-            else:
-                out[cam] = {obj: self._segmenter.segment(rgb, prompt, camera=cam, frame=frame)
-                            for obj, prompt in self._prompts.items()}
+                return many(rgbs[cam], self._prompts, camera=cam, frame=frame)
+            return {obj: self._segmenter.segment(rgbs[cam], prompt, camera=cam, frame=frame)
+                    for obj, prompt in self._prompts.items()}
+
+        # OpenCV lets other threads run while it works on an image
+        done = self._pool.map(masks, self._cameras) if self._pool else map(masks, self._cameras)
+        out = dict(zip(self._cameras, done, strict=True))
         out["oracle"] = self._segmenter.is_oracle
         output.set_value(out)
