@@ -121,7 +121,7 @@ def test_color_finds_lever_and_outlet_in_the_station_views(kitchen):
 def test_segmenter_system(bowl_demo):
     from pydrake.systems.framework import DiagramBuilder
 
-    from dishwash.vision.player import RecordingPlayer
+    from dishwash.vision.player import RecordingPlayer, frame_at
 
     rec = open_recording(bowl_demo)
     builder = DiagramBuilder()
@@ -138,6 +138,14 @@ def test_segmenter_system(bowl_demo):
     masks = seg.GetOutputPort("masks").Eval(seg.GetMyContextFromRoot(context))
     assert masks["oracle"] is False
     assert sum(masks[c]["outlet"].sum() for c in rec.camera_names) > 0
+    # on two threads (the colour segmenter is thread_safe) as on one
+    assert seg._pool is not None
+    one = ColorSegmenter()
+    for cam in rec.camera_names:
+        rgb = rec.read_rgb(cam, frame_at(rec, 1.2))
+        expect = one.segment_many(rgb, prompts, camera=cam)
+        for obj in prompts:
+            np.testing.assert_array_equal(masks[cam][obj], expect[obj])
 
 
 def test_grounded_sam_fails_clearly_without_weights(tmp_path):
