@@ -77,7 +77,6 @@ class RecordingPlayer(LeafSystem):
         output.SetAtIndex(0, float(self._index(context)))
 
 
-
 class FramesAhead:
     """A recording's images read on two threads, one frame ahead: reading frame i starts
     every camera's images of frame i and of i + (i - the frame read before), and keeps
