@@ -93,11 +93,13 @@ class FramesAhead:
     def _start(self, index: int) -> None:
         if index in self._futures or not 0 <= index < self._recording.meta.frame_count:
             return
-        rec = self._recording
         self._futures[index] = {
-            (kind, cam.name): self._pool.submit(
-                rec.read_rgb if kind == "rgb" else rec.read_depth, cam.name, index)
-            for cam in rec.cameras for kind in ("rgb", "depth")}
+            (kind, cam.name): self._pool.submit(self._reader(kind), cam.name, index)
+            for cam in self._recording.cameras for kind in ("rgb", "depth")}
+
+    def _reader(self, kind: str):
+        """`Recording.read_rgb` or `read_depth`."""
+        return self._recording.read_rgb if kind == "rgb" else self._recording.read_depth
 
     def read(self, kind: str, camera: str, index: int):
         with self._lock:
@@ -111,6 +113,5 @@ class FramesAhead:
                 self._last = index
             future = self._futures.get(index, {}).get((kind, camera))
         if future is None:  # not a frame or a camera of the recording: its own error
-            rec = self._recording
-            return (rec.read_rgb if kind == "rgb" else rec.read_depth)(camera, index)
+            return self._reader(kind)(camera, index)
         return future.result()
