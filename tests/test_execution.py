@@ -18,10 +18,12 @@ from dishwash.manipulation.execution import (
     Progress,
     _symmetric_match,
     about_one_axis,
+    carried,
     hinge_turn,
     object_trajectory,
     push_direction,
     push_turn,
+    set_down_boxes,
 )
 from dishwash.manipulation.grasps import grasps_at
 from dishwash.manipulation.messages import MeshBody, TimedTrajectory
@@ -71,6 +73,7 @@ def _maintain() -> dict:
             "parameters": {
                 "X_WO_start": _m(A), "X_WO_end": _m(C),
                 "contact_set_start": ["environment", "hand"],
+                "contact_set_end": ["environment"],
                 "events": [
                     {"time": 1.5, "with": "environment", "contact": False,
                      "reference": "environment", "X_WO": _m(lift), "X_RO": _m(lift)},
@@ -103,6 +106,36 @@ def test_the_trajectory_follows_the_references_of_the_new_scene():
     np.testing.assert_allclose(poses[-1].X_WO.translation(), [0.33, 0.5, 0.9], atol=1e-9)
     assert poses[-1].touching == ("environment",) and poses[0].touching == ("environment",)
     assert poses[1].touching == ("environment",)  # the instant it lifts off
+
+
+def test_a_dish_is_lifted_where_it_stands_and_set_down_on_its_support_here():
+    """In another kitchen the dish stands elsewhere and the rack is elsewhere: it is lifted
+    from where it stands (not from where the demonstration lifted it) and set down on the
+    rack as found here, as it was set down on the rack there."""
+    primitive, = carried([_maintain()])
+    refs = [e["reference"] for e in primitive["parameters"]["events"]]
+    assert refs == [None, "water", "water", "support0"]
+    assert _maintain()["parameters"]["events"][0]["reference"] == "environment"  # a copy
+    start_now = RigidTransform([0.25, 0.45, 0.86])  # on the other side of the sink
+    rack = RigidTransform(RotationMatrix.MakeZRotation(0.1), [0.0, -1.0, -0.04])  # X_delta
+    C_demo = RigidTransform([0.33, 0.5, 0.9])
+    refs_now = {"environment": RigidTransform(), "water": OUTLET_DEMO, "outlet": OUTLET_DEMO,
+                "support0": rack.multiply(C_demo)}
+    refs_demo = {"environment": RigidTransform(), "water": OUTLET_DEMO, "outlet": OUTLET_DEMO,
+                 "support0": C_demo}
+    poses = object_trajectory(primitive, start_now, refs_now, refs_demo, "none")
+    # set down on the rack here, turned with it
+    np.testing.assert_allclose(poses[-1].X_WO.GetAsMatrix4(),
+                               rack.multiply(C_demo).GetAsMatrix4(), atol=1e-9)
+    # lifted on the way from where it stands to the water: not pulled back across the
+    # kitchen to where the demonstration lifted it
+    lift = poses[1].X_WO.translation()
+    assert np.linalg.norm(lift[:2] - start_now.translation()[:2]) < np.linalg.norm(
+        lift[:2] - [0.2, -0.4])
+    # the place where the fingers reach into the rack moves with it
+    (lo, hi), = set_down_boxes([primitive], {"support0": rack})
+    np.testing.assert_allclose((lo + hi) / 2, rack.multiply(C_demo.translation())
+                               + [0, 0, (0.15 - 0.1) / 2], atol=1e-9)
 
 
 def test_the_outlets_orientation_does_not_turn_the_dish():

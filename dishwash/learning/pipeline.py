@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
 from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
@@ -276,6 +277,7 @@ def _spans(events: list[dict], other: str, end: float) -> list[tuple[float, floa
 
 
 TRACK_FILE = "track.json"  # beside policy.json: what was estimated at every frame
+ENVIRONMENT_CLOUD = "environment.ply"  # beside policy.json: the environment model's points
 
 
 def _json_array(a, decimals: int) -> list:
@@ -421,13 +423,17 @@ def learn(*, recording, out, segmenter: str = "color", gsam_weights=None, frame_
                     "parts": [q.name for q in f.parts]}
 
         _write_track(writer.root / TRACK_FILE, trajectories, contacts, fitness)
+        # the environment model's points: what a dish is set down on is found in another
+        # scene by them (`vision.support`; the Poisson surface fattens the rack's rails)
+        o3d.io.write_point_cloud(str(writer.root / ENVIRONMENT_CLOUD),
+                                 models["environment"].cloud.to_open3d(), write_ascii=False)
         policy = {
             "task": rec.meta.source or "demonstration",
             "objects": {o: {"prompt": prompts[o], "model": entry(o),
                             "symmetry": symmetry(prompts[o]),
                             "X_WO_model": _matrix(models[o].X_WO)}
                         for o in models if not models[o].static},
-            "environment": entry("environment"),
+            "environment": {**entry("environment"), "cloud": ENVIRONMENT_CLOUD},
             "primitives": policy_prims,
             "provenance": {"recording": str(rec.root), "segmenter": seg.name,
                            "oracle": seg.is_oracle, "frame_step": frame_step,

@@ -7,13 +7,15 @@ Schema (version 1)::
      "objects": {name: {"prompt": str, "model": {"sdf": str, "visual": str,
                                                   "parts": [str]}, "symmetry": "z" | "none",
                        "X_WO_model": 4x4}},
-     "environment": {"sdf": str, "visual": str, "parts": [str]},
+     "environment": {"sdf": str, "visual": str, "parts": [str], "cloud": str},
      "primitives": [{"type": "make_contact" | "maintain_contact" | "break_contact",
                      "object": str, "start": float, "end": float,
                      "parameters": {...}}],
      "provenance": {...}}
 
-Model paths are relative to the policy directory. `load_policy` validates every field and
+Model paths are relative to the policy directory. The environment's `cloud` (a PLY of the
+environment model's points, what the executor finds a set-down's support by) is optional:
+policies learned before it have none. `load_policy` validates every field and
 names the one that is wrong; `write_policy` writes into a temporary directory and renames it
 into place, so a failed run leaves no half-written policy.
 """
@@ -89,7 +91,11 @@ def validate(policy: dict, root: Path, path: str = "policy.json") -> dict:
         if _require(obj, "symmetry", str, where) not in SYMMETRIES:
             raise PolicyError(f"{where}: field 'symmetry' must be one of {SYMMETRIES}")
         _check_pose(_require(obj, "X_WO_model", list, where), where, "X_WO_model")
-    _check_model(_require(policy, "environment", dict, path), root, f"{path}: environment")
+    env = _require(policy, "environment", dict, path)
+    _check_model(env, root, f"{path}: environment")
+    if "cloud" in env and not (isinstance(env["cloud"], str) and (root / env["cloud"]).is_file()):
+        raise PolicyError(f"{path}: environment: field 'cloud': {root / str(env['cloud'])} "
+                          "does not exist")
     for i, p in enumerate(_require(policy, "primitives", list, path)):
         where = f"{path}: primitives[{i}]"
         if _require(p, "type", str, where) not in TYPES:

@@ -10,9 +10,11 @@ hand action:
 
 The object trajectory of a maintained contact is the demonstration's (its key poses),
 carried into this scene by the reference objects it touched there: from the object's own
-latched start pose, through the water outlet while the water touches it, to the
-environment where it is set down (the outlet by its position only); between two
-references the object is blended in time between the poses each gives. A pushed lever
+latched start pose (lifted from where it stands here), through the water outlet while the
+water touches it (by the outlet's position only), to what it is set down on: the piece of
+the demonstration's environment model under it there (the drying rack), found again in
+this scene's (`vision.support`); between two references the object is blended in time
+between the poses each gives. A pushed lever
 turns about its hinge, a little further than shown, except back to its rest: there the
 push ends where the lever was first perceived, never further than shown.
 The state (current primitive and step, latched poses, the reconstructed scene, the chosen
@@ -28,6 +30,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
 import trimesh
 from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.common.value import AbstractValue
@@ -48,6 +51,9 @@ from dishwash.manipulation.perception import (
 from dishwash.manipulation.proposals import KeyPose
 from dishwash.vision.fusion import Workspace, tsdf_fuse, tsdf_surface
 from dishwash.vision.models import PLANNING_PARTS, build_meshes, environment_model
+from dishwash.vision.support import MIN_FITNESS as SUPPORT_FIT
+from dishwash.vision.support import MIN_SCORE as SUPPORT_SCORE
+from dishwash.vision.support import find_support, support_template
 from dishwash.world.fr3 import HAND_MAX_OPENING
 
 logger = logging.getLogger(__name__)
@@ -299,18 +305,67 @@ def support_top(parts: tuple, points_W: np.ndarray, around: float = 0.03,
     return float(np.median(z[z > z.max() - layer]))
 
 
-def set_down_boxes(primitives: list[dict]) -> list[tuple[np.ndarray, np.ndarray]]:
+def set_down_event(primitive: dict) -> int | None:
+    """The index of the event where a held object's maintained contact sets it down: the
+    last contact it makes with the environment, when it ends on it; None if it has none."""
+    params = primitive["parameters"]
+    if (primitive["type"] != "maintain_contact" or not holds_object(primitive["object"])
+            or "environment" not in params.get("contact_set_end", [])):
+        return None
+    events = params.get("events", [])
+    made = [i for i, e in enumerate(events) if e["with"] == "environment" and e["contact"]]
+    return max(made, key=lambda i: float(events[i]["time"])) if made else None
+
+
+def support_reference(k: int) -> str:
+    """The reference name of what primitive k sets its object down on."""
+    return f"support{k}"
+
+
+def carried(primitives: list[dict], supports: bool = True) -> list[dict]:
+    """The primitives with the references of a held object's contacts with the environment
+    as this scene has them: where it is lifted from, none (its own latched start pose
+    carries it there: it was picked up where it stands here); where it is set down, the
+    support under it there (`support_reference`; without `supports`, the world, as the
+    demonstration has it). The demonstration has the environment for both, which is the
+    same place only in the kitchen it was recorded in."""
+    out = []
+    for k, prim in enumerate(primitives):
+        down = set_down_event(prim)
+        if prim["type"] != "maintain_contact" or not holds_object(prim["object"]):
+            out.append(prim)
+            continue
+        params = prim["parameters"]
+        on = "environment" in params.get("contact_set_start", [])
+        events = []
+        for i, e in sorted(enumerate(params.get("events", [])), key=lambda a: a[1]["time"]):
+            if e["with"] == "environment" and i == down and supports:
+                e = {**e, "reference": support_reference(k)}
+            elif e["with"] == "environment" and on and not e["contact"]:
+                e = {**e, "reference": None}
+            if e["with"] == "environment":
+                on = bool(e["contact"])
+            events.append((i, e))
+        events.sort(key=lambda a: a[0])
+        out.append({**prim, "parameters": {**params, "events": [e for _, e in events]}})
+    return out
+
+
+def set_down_boxes(primitives: list[dict], supports: dict | None = None
+                   ) -> list[tuple[np.ndarray, np.ndarray]]:
     """(lower, upper) round each place where a maintained contact of a held object ends on
-    the environment: its pose at the end is the demonstration's, the environment being its
-    reference in both scenes (`object_trajectory`). The fingers setting a dish down reach
-    into what it rests on there, as they do round its base when they pick it up."""
+    the environment: its pose at the end is the demonstration's carried by the support found
+    under it here (`supports`: {reference: X_delta}; none found, the world). The fingers
+    setting a dish down reach into what it rests on there, as they do round its base when
+    they pick it up."""
     half, below, above = SET_DOWN_MARGIN
     boxes = []
-    for prim in primitives:
+    for k, prim in enumerate(primitives):
         params = prim["parameters"]
         if (prim["type"] == "maintain_contact" and holds_object(prim["object"])
                 and "environment" in params.get("contact_set_end", [])):
-            c = matrix(params["X_WO_end"]).translation()
+            X = (supports or {}).get(support_reference(k), RigidTransform())
+            c = X.multiply(matrix(params["X_WO_end"]).translation())
             boxes.append((c - [half, half, below], c + [half, half, above]))
     return boxes
 
@@ -382,6 +437,10 @@ class Progress:
     first: dict = field(default_factory=dict)  # each object's pose when first perceived
     previous: dict = field(default_factory=dict)  # last PoseEstimates
     environment: tuple = ()  # MeshBody of the reconstructed environment
+    # {reference: X_delta} of what each set-down is on, found here (`vision.support`), and
+    # {reference: why} of those not found
+    supports: dict = field(default_factory=dict)
+    unsupported: dict = field(default_factory=dict)
     survey: tuple = ()  # the first frames' SceneObservations, before it is built
     grasp: Grasp | None = None
     carry: tuple = ()  # the carry the reach checked with the grasp (`IkPlan.carry`)
@@ -432,6 +491,23 @@ class PolicyExecutor(LeafSystem):
                            "outlet": matrix(policy["objects"]["outlet"]["X_WO_model"]),
                            "environment": RigidTransform()} \
             if "outlet" in policy["objects"] else {"environment": RigidTransform()}
+        # what each set-down is on: the demonstration's environment round the object there
+        cloud = policy["environment"].get("cloud")
+        self._primitives = carried(policy["primitives"], supports=bool(cloud))
+        self._supports = {}
+        env = np.asarray(o3d.io.read_point_cloud(str(self._root / cloud)).points) \
+            if cloud and any(set_down_event(q) is not None for q in self._primitives) else None
+        for k, prim in enumerate(self._primitives):
+            down = set_down_event(prim)
+            if down is not None and env is None:
+                logger.warning("the policy has no environment cloud (learned before it had "
+                               "one): the %s is set down where the demonstration set it down, "
+                               "in the world", prim["object"])
+            elif down is not None:
+                c = matrix(prim["parameters"]["events"][down]["X_WO"]).translation()
+                self._supports[support_reference(k)] = (prim["object"], c,
+                                                        support_template(env, c))
+                self._demo_refs[support_reference(k)] = RigidTransform(c)
         self._scene = self.DeclareAbstractInputPort("scene", AbstractValue.Make(object()))
         self._plan = self.DeclareAbstractInputPort("plan", AbstractValue.Make(object()))
         self._traj = self.DeclareAbstractInputPort(
@@ -461,7 +537,8 @@ class PolicyExecutor(LeafSystem):
 
     @property
     def primitives(self) -> list[dict]:
-        return self._policy["primitives"]
+        """The policy's primitives with this scene's references (`carried`)."""
+        return self._primitives
 
     def _primitive(self, k: int) -> dict:
         """Primitive k (the last one past the end)."""
@@ -607,6 +684,7 @@ class PolicyExecutor(LeafSystem):
             views = [v for seen in (*p.survey, scene) for v in seen.views]
             cloud = environment_model(
                 flatten_supports(tsdf_fuse(views, scene.workspace, TSDF_VOXEL)), [])
+            p = self._find_supports(p, t, cloud.cloud.points)
             fixtures = [X.translation() for o, X in poses.items() if o in FIXTURES]
             boxes = [(np.min(fixtures, axis=0) - FINE_MARGIN,
                       np.max(fixtures, axis=0) + FINE_MARGIN)] if fixtures else []
@@ -622,7 +700,7 @@ class PolicyExecutor(LeafSystem):
                                  fine_boxes=boxes,
                                  keep_out=(fixture_points, FIXTURE_CLEARANCE),
                                  fine_grow=FIXTURE_GROWTH,
-                                 support_boxes=set_down_boxes(self.primitives),
+                                 support_boxes=set_down_boxes(self.primitives, p.supports),
                                  fine_surface=fine)
             # and the space round the lever that no camera saw (`unseen_near`)
             parts = [trimesh.load(f, force="mesh") for f in files.parts]
@@ -640,6 +718,27 @@ class PolicyExecutor(LeafSystem):
                          f"{len(files.parts)} convex parts, {len(unseen)} unseen")
         return p.logged(t, "perceived " + ", ".join(
             f"{o} at {np.round(X.translation(), 3).tolist()}" for o, X in poses.items()))
+
+    def _find_supports(self, p: Progress, t: float, points: np.ndarray) -> Progress:
+        """What each set-down of the policy is on, found in this scene's environment points
+        (`find_support`). One not there fails the reach of its object (`_reach`)."""
+        found, missing = {}, {}
+        for ref, (obj, c, template) in self._supports.items():
+            s = find_support(template, points, c)
+            if not s.ok:
+                missing[ref] = (f"what the demonstration set the {obj} down on (round "
+                                f"{np.round(c, 3).tolist()} there) is not in this scene's "
+                                f"environment model: best match {s.score:.2f} (at least "
+                                f"{SUPPORT_SCORE}), {s.fitness:.0%} of it fits (at least "
+                                f"{SUPPORT_FIT:.0%})")
+                p = p.logged(t, missing[ref])
+                continue
+            found[ref] = s.X_delta
+            yaw = np.degrees(s.X_delta.rotation().ToRollPitchYaw().yaw_angle())
+            p = p.logged(t, f"the {obj} is set down on what is at "
+                         f"{np.round(s.X_delta.multiply(c), 3).tolist()} here (turned "
+                         f"{yaw:.0f} deg; match {s.score:.2f}, {s.fitness:.0%} fits)")
+        return replace(p, supports=found, unsupported=missing)
 
     def _next(self, context, p: Progress, t: float, q_end: np.ndarray) -> Progress:
         prims = self.primitives
@@ -737,6 +836,11 @@ class PolicyExecutor(LeafSystem):
         if obj not in p.poses:
             return self._fail(context, p, t, "pose_estimation", f"the {obj} was not posed")
         X_WO = p.poses[obj]
+        unsupported = [p.unsupported[support_reference(j)] for j in range(len(self.primitives))
+                       if self.primitives[j]["object"] == obj
+                       and support_reference(j) in p.unsupported]
+        if unsupported:
+            return self._fail(context, p, t, "pose_estimation", unsupported[0])
         if holds_object(obj) and "environment" in prim["parameters"].get(
                 "contact_set_start", []):
             X_WO = stand_as_demonstrated(X_WO, matrix(prim["parameters"]["X_WO_start"]))
@@ -803,7 +907,8 @@ class PolicyExecutor(LeafSystem):
                                  rest=rest)
 
     def _refs_now(self, p: Progress) -> dict:
-        refs = {"environment": RigidTransform()}
+        refs = {"environment": RigidTransform(),
+                **{ref: X.multiply(self._demo_refs[ref]) for ref, X in p.supports.items()}}
         if "outlet" in p.poses:
             refs["water"] = refs["outlet"] = p.poses["outlet"]
         return refs
