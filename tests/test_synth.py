@@ -207,3 +207,16 @@ def test_contact_truth_is_on_the_touched_surface(bowl_demo):
         assert 0.6 * spec.radius < np.hypot(p[0], p[1]) < spec.radius + 0.005
         assert 0.0 < p[2] < spec.height + 0.005
     assert all(len(c["locations_O"]) >= 1 for c in truth)
+
+
+def test_two_processes_render_the_same_demo(tmp_path):
+    scenario = demo_scenario(small(), "wash_bowl", cameras=2, width=48, height=36, fps=2.0,
+                             noise="realistic", seed=4)
+    one, two = (synthesize_demo(scenario=scenario, task="wash_bowl", out=tmp_path / name,
+                                parallel=parallel)
+                for name, parallel in (("one", False), ("two", True)))
+    files = sorted(p.relative_to(one) for p in one.rglob("*") if p.is_file())
+    assert len(files) > 4 * open_recording(one).meta.frame_count
+    assert files == sorted(p.relative_to(two) for p in two.rglob("*") if p.is_file())
+    for f in files:
+        assert (one / f).read_bytes() == (two / f).read_bytes(), f

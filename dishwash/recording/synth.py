@@ -9,10 +9,14 @@ is in `ground_truth/calibration.json`.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
+import multiprocessing
+import os
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +33,8 @@ log = logging.getLogger(__name__)
 LEVER_PROMPT = "the blue faucet lever"
 OUTLET_PROMPT = "the green water outlet"
 HAND_PROMPT = "a human hand"
+RENDER_BLOCK = 8  # frames handed to the two rendering processes at a time
+PARALLEL_PIXELS = 50e6  # frames x cameras x pixels from which a second process renders
 
 
 def demo_scenario(scenario: Scenario, task: str, *, cameras: int | None = None,
@@ -100,10 +106,64 @@ def contact_truth(scene: DemoScene, script, cluster: float = 0.02) -> list[dict]
     return out
 
 
+class _Renderer:
+    """A second process that renders frames of the same scene, so that the demonstration
+    renders on two cores (rendering is most of its time, and Drake's render holds the GIL).
+    Spawned, not forked: this process holds Drake's and VTK's threads. Each job is a list of
+    (script state, wash state): the dirt and the water depend on every frame before, so this
+    process steps them and the other only sets them."""
+
+    _scene: DemoScene | None = None
+    _context = None
+
+    def __init__(self, scenario: Scenario):
+        from pydrake.common.yaml import yaml_dump_typed
+
+        self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                         initializer=_Renderer._start,
+                                         initargs=(yaml_dump_typed(scenario),))
+
+    @staticmethod
+    def _start(scenario_yaml: str) -> None:
+        from pydrake.common.yaml import yaml_load_typed
+
+        _Renderer._scene = DemoScene(yaml_load_typed(schema=Scenario, data=scenario_yaml))
+        _Renderer._context = _Renderer._scene.CreateDefaultContext()
+
+    @staticmethod
+    def _render(shown: list) -> list[dict]:
+        return [_render_frame(_Renderer._scene, _Renderer._context, state, wash)
+                for state, wash in shown]
+
+    def submit(self, shown: list):
+        return self._pool.submit(_Renderer._render, shown)
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _render_frame(scene: DemoScene, context, state, wash) -> dict:
+    """{camera: (rgb, depth, label)} of one frame (`DemoScene.render`), clean."""
+    _set_scene(scene, context, state)
+    scene.set_wash(context, wash)
+    return {name: scene.render(context, name) for name in scene.camera_names}
+
+
+def two_processes(scenario: Scenario, frames: int) -> bool:
+    """Whether the demonstration is worth a second rendering process: one takes about 10 s
+    to start, so small demonstrations (the tests') render in this one alone."""
+    rig = scenario.cameras
+    return (os.cpu_count() or 1) > 1 and frames * rig.count * rig.width * rig.height \
+        >= PARALLEL_PIXELS
+
+
 def synthesize_demo(*, scenario: Scenario, task: str, out: Path,
                     progress: Callable[[int, int], None] | None = None,
-                    overwrite: bool = False) -> Path:
-    """Renders the demonstration of `task` in `scenario` (see `demo_scenario`) to `out`."""
+                    overwrite: bool = False, parallel: bool | None = None) -> Path:
+    """Renders the demonstration of `task` in `scenario` (see `demo_scenario`) to `out`.
+    `parallel`: render every other frame in a second process (`_Renderer`; None: when
+    `two_processes` says so). The recording is the same either way: the noise is drawn here,
+    frame by frame, in order."""
     scene = DemoScene(scenario)
     script = build_script(scene, task, np.random.default_rng(scenario.random_seed))
     fps = scenario.cameras.fps
@@ -117,32 +177,48 @@ def synthesize_demo(*, scenario: Scenario, task: str, out: Path,
     context = scene.CreateDefaultContext()
     names = scene.camera_names
     per_frame = []
-    with RecordingWriter(Path(out), truth, overwrite=overwrite) as writer:
+    parallel = two_processes(scenario, frames) if parallel is None else parallel
+    with RecordingWriter(Path(out), truth, overwrite=overwrite) as writer, \
+            contextlib.closing(_Renderer(scenario)) if parallel \
+            else contextlib.nullcontext() as renderer:
         gt = writer.root / "ground_truth"
         for name in names:
             (gt / "labels" / name).mkdir(parents=True)
-        for i in range(frames):
-            t = i / fps
-            state = script.state(t)
-            _set_scene(scene, context, state)
-            wash = scene.wash(context, 1.0 / fps)
-            images = {}
-            for name in names:
-                rgb, depth, label = scene.render(context, name)
-                images[name] = (noisy_rgb(rgb, noise_rng, profile),
-                                noisy_depth(depth, rgb, noise_rng, profile))
-                write_png(gt / "labels" / name / f"{i:06d}.png", label.astype(np.uint16))
-            writer.frame(images)
-            per_frame.append({
-                "t": round(t, 6), "hand": _pose(state.X_WH),
-                "objects": {n: _pose(X) for n, X in state.dishes.items()},
-                "lever": round(state.lever, 6), "water_on": scene.water_running(context),
-                "dirt_left": {n: int((~w.washed).sum()) for n, w in wash.dishes.items()},
-                "water_m3": {n: w.water for n, w in wash.dishes.items()},
-                "contacts": sorted(list(p) for p in scene.contacts(context)),
-            })
-            if progress:
-                progress(i + 1, frames)
+        for first in range(0, frames, RENDER_BLOCK):
+            block = range(first, min(first + RENDER_BLOCK, frames))
+            shown = []
+            for i in block:
+                t = i / fps
+                state = script.state(t)
+                _set_scene(scene, context, state)
+                wash = scene.wash(context, 1.0 / fps)
+                shown.append((state, wash))
+                per_frame.append({
+                    "t": round(t, 6), "hand": _pose(state.X_WH),
+                    "objects": {n: _pose(X) for n, X in state.dishes.items()},
+                    "lever": round(state.lever, 6), "water_on": scene.water_running(context),
+                    "dirt_left": {n: int((~w.washed).sum()) for n, w in wash.dishes.items()},
+                    "water_m3": {n: w.water for n, w in wash.dishes.items()},
+                    "contacts": sorted(list(p) for p in scene.contacts(context)),
+                })
+            theirs = renderer.submit(shown[1::2]) if renderer else None
+            mine = [_render_frame(scene, context, *s) for s in (shown[0::2] if renderer
+                                                                else shown)]
+            scene.set_wash(context, shown[-1][1])  # the next frame's wash goes on from here
+            rendered = mine
+            if theirs is not None:
+                rendered = [None] * len(shown)
+                rendered[0::2], rendered[1::2] = mine, theirs.result()
+            for i, views in zip(block, rendered, strict=True):
+                images = {}
+                for name in names:
+                    rgb, depth, label = views[name]
+                    images[name] = (noisy_rgb(rgb, noise_rng, profile),
+                                    noisy_depth(depth, rgb, noise_rng, profile))
+                    write_png(gt / "labels" / name / f"{i:06d}.png", label.astype(np.uint16))
+                writer.frame(images)
+                if progress:
+                    progress(i + 1, frames)
         write_json(gt / "frames.json", per_frame)
         write_json(gt / "primitives.json", script.primitives)
         write_json(gt / "contacts.json", contact_truth(scene, script))

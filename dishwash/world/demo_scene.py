@@ -124,6 +124,12 @@ class DemoScene(WorldFacts, Diagram):
         self._lever.set_angle(pc, old)
         return X
 
+    def set_wash(self, context, state: WashState) -> None:
+        """Sets the dirt and the water (as `wash` left them at some instant)."""
+        w = self._world
+        w.washing.GetMyMutableContextFromRoot(context).SetAbstractState(
+            w.washing.state_index, state)
+
     def wash(self, context, dt: float) -> WashState:
         """Advances dirt and water by dt with the dishes where they are now."""
         w = self._world
@@ -131,7 +137,7 @@ class DemoScene(WorldFacts, Diagram):
         old = wc.get_abstract_state(w.washing.state_index).get_value()
         poses = w.plant.get_body_poses_output_port().Eval(self._plant_context(context))
         new = w.washing.step(old, poses, self.water_running(context), dt)
-        wc.SetAbstractState(w.washing.state_index, new)
+        self.set_wash(context, new)
         return new
 
     # --- what the cameras and the ground truth read ---------------------------------------
