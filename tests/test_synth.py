@@ -210,13 +210,15 @@ def test_contact_truth_is_on_the_touched_surface(bowl_demo):
 
 
 def test_two_processes_render_the_same_demo(tmp_path):
-    scenario = demo_scenario(small(), "wash_bowl", cameras=2, width=48, height=36, fps=2.0,
+    # 320 x 240: at 48 x 36 a second process rendering from its scene's first context (which
+    # renders camera0's rack a few pixels differently) made the same recording
+    scenario = demo_scenario(small(), "wash_bowl", cameras=1, width=320, height=240, fps=1.0,
                              noise="realistic", seed=4)
     one, two = (synthesize_demo(scenario=scenario, task="wash_bowl", out=tmp_path / name,
                                 parallel=parallel)
                 for name, parallel in (("one", False), ("two", True)))
     files = sorted(p.relative_to(one) for p in one.rglob("*") if p.is_file())
-    assert len(files) > 4 * open_recording(one).meta.frame_count
+    assert len(files) > 3 * open_recording(one).meta.frame_count
     assert files == sorted(p.relative_to(two) for p in two.rglob("*") if p.is_file())
     for f in files:
         assert (one / f).read_bytes() == (two / f).read_bytes(), f

@@ -127,8 +127,13 @@ class _Renderer:
     def _start(scenario_yaml: str) -> None:
         from pydrake.common.yaml import yaml_load_typed
 
-        _Renderer._scene = DemoScene(yaml_load_typed(schema=Scenario, data=scenario_yaml))
-        _Renderer._context = _Renderer._scene.CreateDefaultContext()
+        scene = DemoScene(yaml_load_typed(schema=Scenario, data=scenario_yaml))
+        # A scene's first context renders a few pixels differently from the ones made after
+        # it (camera0's view of the lab's rack: 8 pixels, by up to 40 of 255), and
+        # `synthesize_demo` renders from its second (`build_script` makes the first): so
+        # does this process.
+        scene.CreateDefaultContext()
+        _Renderer._scene, _Renderer._context = scene, scene.CreateDefaultContext()
 
     @staticmethod
     def _render(shown: list) -> list[dict]:
