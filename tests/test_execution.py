@@ -1145,8 +1145,8 @@ def test_after_a_failure_the_failed_objects_later_primitives_are_skipped(tmp_pat
     outlet's failing too, nothing is left and the arm stays where it is. A maintained
     contact failing does not give its object up."""
     executor, context, hand, grasp = _two_objects_executor(tmp_path, 0.08)
-    policy = executor._policy
-    policy["primitives"].append({**policy["primitives"][0], "start": 4.0, "end": 5.0})
+    primitives = executor.primitives  # the executor's own (`carried`)
+    primitives.append({**primitives[0], "start": 4.0, "end": 5.0})
     def fail(p: Progress, primitive: int, phase: str = "reach") -> Progress:
         """Primitive `primitive` failing, reached from `p` (not while recovering)."""
         return executor._fail(context, replace(p, primitive=primitive, phase=phase,
@@ -1161,7 +1161,7 @@ def test_after_a_failure_the_failed_objects_later_primitives_are_skipped(tmp_pat
     assert p.failure.step == "make_contact bowl"
     # a maintained contact failing, the object was touched and may have moved as shown:
     # its later primitives still follow
-    policy["primitives"].insert(1, {**policy["primitives"][0], "type": "maintain_contact"})
+    primitives.insert(1, {**primitives[0], "type": "maintain_contact"})
     p = fail(Progress(), 1, "follow")
     assert p.phase == "retreat" and p.given_up == () and p.primitive == 1
     p = fail(p, 2)

@@ -492,7 +492,7 @@ class PolicyExecutor(LeafSystem):
                            "environment": RigidTransform()} \
             if "outlet" in policy["objects"] else {"environment": RigidTransform()}
         # what each set-down is on: the demonstration's environment round the object there
-        cloud = policy["environment"].get("cloud")
+        cloud = policy.get("environment", {}).get("cloud")
         self._primitives = carried(policy["primitives"], supports=bool(cloud))
         self._supports = {}
         env = np.asarray(o3d.io.read_point_cloud(str(self._root / cloud)).points) \
