@@ -682,9 +682,11 @@ class PolicyExecutor(LeafSystem):
             # averages every camera's every frame, and a camera that sees through a voxel
             # clears it.
             views = [v for seen in (*p.survey, scene) for v in seen.views]
-            cloud = environment_model(
-                flatten_supports(tsdf_fuse(views, scene.workspace, TSDF_VOXEL)), [])
-            p = self._find_supports(p, t, cloud.cloud.points)
+            fused = tsdf_fuse(views, scene.workspace, TSDF_VOXEL)
+            # what the dishes are set down on, found as the cameras see it (flattened onto
+            # the counter's plane, the rack's tray and wires are not there)
+            p = self._find_supports(p, t, environment_model(fused, []).cloud.points)
+            cloud = environment_model(flatten_supports(fused), [])
             fixtures = [X.translation() for o, X in poses.items() if o in FIXTURES]
             boxes = [(np.min(fixtures, axis=0) - FINE_MARGIN,
                       np.max(fixtures, axis=0) + FINE_MARGIN)] if fixtures else []

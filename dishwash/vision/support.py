@@ -32,10 +32,16 @@ GROW = 2
 RADIUS = 0.2  # m: the template's disc round the set-down (a rack is some 30 cm across)
 BELOW, ABOVE = 0.08, 0.15  # m: the template's heights kept below and above the set-down
 YAW_STEP = 10.0  # degrees between the template's turns
-TIE = 0.02  # matches this close to the best count as the best: the smallest turn wins
-ICP_THRESHOLDS = (0.02, 0.01)  # m: ICP's correspondence distance, coarse then fine
-MIN_SCORE = 0.5  # the correlation below which the support is not there
-MIN_FITNESS = 0.5  # the template's points with a scene point within FIT_DISTANCE, at least
+# Matches this close to the best count as the best, and the smallest turn of them wins: a
+# rack looks much the same turned a quarter or half a turn (the lab policies' template
+# matched the lab's own rack at 0.787 unturned and 0.797-0.815 turned half a turn)
+TIE = 0.05
+RISE = 0.03  # m: what stands this far above the surface round it is matched by ICP (the rails)
+UNDER = 0.06  # m round the set-down where the surface it rests on is measured
+ICP_THRESHOLDS = (0.03, 0.015)  # m: ICP's correspondence distance, coarse then fine
+MIN_SCORE = 0.6  # the correlation below which the support is not there (0.43 in a kitchen
+# without its rack, 0.78-0.83 where it is, for the three lab policies in the lab and at home)
+MIN_FITNESS = 0.25  # of the template's raised points, a raised scene point within FIT_DISTANCE
 FIT_DISTANCE = 0.01  # m
 
 
@@ -89,15 +95,31 @@ def _upright(X: np.ndarray) -> RigidTransform:
     return RigidTransform(RotationMatrix.MakeZRotation(yaw), X[:3, 3])
 
 
-def _fitness(template: np.ndarray, tree: cKDTree, X: RigidTransform) -> float:
-    d, _ = tree.query(X.multiply(template.T).T, k=1, distance_upper_bound=FIT_DISTANCE)
+def _level(points: np.ndarray, bin_size: float = 0.005) -> float:
+    """The height most of the points lie at (a histogram's peak, refined by the median of
+    the points in its bin)."""
+    z = points[:, 2]
+    counts, edges = np.histogram(z, np.arange(z.min(), z.max() + 2 * bin_size, bin_size))
+    k = int(np.argmax(counts))
+    return float(np.median(z[(z >= edges[k]) & (z <= edges[k + 1])]))
+
+
+def _raised(points: np.ndarray) -> np.ndarray:
+    """The points RISE over their level (`_level`), flattened onto z = 0."""
+    up = points[points[:, 2] > _level(points) + RISE] if len(points) else points
+    return np.column_stack([up[:, :2], np.zeros(len(up))])
+
+
+def _fitness(raised_t: np.ndarray, tree: cKDTree, X: RigidTransform) -> float:
+    if not len(raised_t):
+        return 0.0
+    d, _ = tree.query(X.multiply(raised_t.T).T, k=1, distance_upper_bound=FIT_DISTANCE)
     return float(np.mean(np.isfinite(d)))
 
 
 def _best_match(template: np.ndarray, scene: np.ndarray, center: np.ndarray,
-                cell: float) -> tuple[float, float, np.ndarray, float]:
-    """(score, yaw, the template's centre's (x, y) in the scene, the rise from the
-    template's heights to the scene's: their median difference) of the best height-map
+                cell: float) -> tuple[float, float, np.ndarray]:
+    """(score, yaw, the template's centre's (x, y) in the scene) of the best height-map
     match; of the matches within TIE of the best, the one turned least."""
     radius = float(np.linalg.norm(template[:, :2] - center[:2], axis=1).max())
     n = int(np.ceil(2 * radius / cell)) + 1
@@ -112,13 +134,14 @@ def _best_match(template: np.ndarray, scene: np.ndarray, center: np.ndarray,
             continue
         r = cv2.matchTemplate(scene_map, t_map, cv2.TM_CCOEFF_NORMED,
                               mask=seen.astype(np.float32))
-        r[~np.isfinite(r)] = -1.0
+        # a window of the scene that is flat (the filled cells beyond what was seen) has no
+        # variance: OpenCV gives NaN, inf or nonsense there
+        r[~np.isfinite(r) | (r > 1.0 + 1e-4)] = -1.0
         i, j = np.unravel_index(int(np.argmax(r)), r.shape)
         xy = lo_s + (np.array([i, j]) + n / 2) * cell
-        dz = float(np.median(scene_map[i:i + n, j:j + n][seen] - t_map[seen]))
-        found.append((float(r[i, j]), float((yaw + np.pi) % (2 * np.pi) - np.pi), xy, dz))
+        found.append((float(r[i, j]), float((yaw + np.pi) % (2 * np.pi) - np.pi), xy))
     if not found:
-        return -1.0, 0.0, center[:2].copy(), 0.0
+        return -1.0, 0.0, center[:2].copy()
     best = max(f[0] for f in found)
     return min((f for f in found if f[0] >= best - TIE), key=lambda f: abs(f[1]))
 
@@ -128,26 +151,41 @@ def find_support(template: np.ndarray, scene: np.ndarray, center, cell: float = 
                  ) -> SupportEstimate:
     """Where the `template` (points of the demonstration's environment round `center`, W)
     stands in the `scene` (points of this scene's environment, W): the upright transform
-    that maps the one onto the other (see the module docstring), with its score and
-    fitness (`SupportEstimate.ok`: found)."""
+    that maps the one onto the other, with its score and fitness (`SupportEstimate.ok`:
+    found). The turn and the shift along the counter are the height maps' best match
+    (`_best_match`), refined by ICP of what rises above the counter (`_raised`: the rails),
+    kept if it fits them better; the rise is that of the surface the object rests on (the
+    heights most points within UNDER of the set-down lie at, in each)."""
     center = np.asarray(center, float)
     template, scene = np.asarray(template, float), np.asarray(scene, float)
     if len(template) < 10 or len(scene) < 10:
         return SupportEstimate(RigidTransform(), -1.0, 0.0)
-    score, yaw, xy, dz = _best_match(template, scene, center, cell)
-    turned = _turned(template, center, yaw)
-    near = scene[np.linalg.norm(scene[:, :2] - xy, axis=1)
-                 <= np.linalg.norm(turned[:, :2] - center[:2], axis=1).max() + 0.05]
-    tree = cKDTree(scene)
-    X = RigidTransform([*(xy - center[:2]), dz]).multiply(
+    score, yaw, xy = _best_match(template, scene, center, cell)
+    radius = float(np.linalg.norm(template[:, :2] - center[:2], axis=1).max())
+    near = scene[(np.linalg.norm(scene[:, :2] - xy, axis=1) <= radius + 0.05)
+                 & (np.abs(scene[:, 2] - center[2]) <= max(BELOW, ABOVE) + 0.1)]
+    X = RigidTransform([*(xy - center[:2]), 0.0]).multiply(
         RigidTransform(RotationMatrix.MakeZRotation(yaw), center - _turned(
             center[None], np.zeros(3), yaw)[0]))
-    if len(near) >= 10:
-        src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(template))
-        dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(near))
-        for threshold in ICP_THRESHOLDS:
-            result = REG.registration_icp(src, dst, threshold, X.GetAsMatrix4(),
-                                          REG.TransformationEstimationPointToPoint(),
-                                          REG.ICPConvergenceCriteria(max_iteration=50))
-            X = _upright(np.asarray(result.transformation))
-    return SupportEstimate(X, score, _fitness(template, tree, X))
+    raised_t, raised_s = _raised(template), _raised(near)
+    if len(raised_t) < 10 or len(raised_s) < 10:
+        return SupportEstimate(X, score, 0.0)
+    tree = cKDTree(raised_s)
+    fitness = _fitness(raised_t, tree, X)
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(raised_t))
+    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(raised_s))
+    X_icp = X
+    for threshold in ICP_THRESHOLDS:
+        result = REG.registration_icp(src, dst, threshold, X_icp.GetAsMatrix4(),
+                                      REG.TransformationEstimationPointToPoint(),
+                                      REG.ICPConvergenceCriteria(max_iteration=50))
+        X_icp = _upright(np.asarray(result.transformation))
+    X_icp = RigidTransform(X_icp.rotation(), [*X_icp.translation()[:2], 0.0])
+    if _fitness(raised_t, tree, X_icp) > fitness:
+        X, fitness = X_icp, _fitness(raised_t, tree, X_icp)
+    c_here = X.multiply(center)
+    under_t = template[np.linalg.norm(template[:, :2] - center[:2], axis=1) <= UNDER]
+    under_s = near[np.linalg.norm(near[:, :2] - c_here[:2], axis=1) <= UNDER]
+    dz = _level(under_s) - _level(under_t) if len(under_t) and len(under_s) else 0.0
+    return SupportEstimate(RigidTransform(X.rotation(), [*X.translation()[:2], dz]), score,
+                           fitness)
