@@ -13,12 +13,14 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import DiagramBuilder
 
 from dishwash.manipulation.execution import (
+    WRONG_WAY,
     PlanRequest,
     PolicyExecutor,
     Progress,
     _symmetric_match,
     about_one_axis,
     carried,
+    half_turn,
     hinge_turn,
     object_trajectory,
     push_direction,
@@ -1370,3 +1372,57 @@ def test_a_join_takes_the_way_that_sweeps_the_hand_least(tmp_path):
     offsets = straight - a
     np.testing.assert_allclose(offsets - np.outer(offsets @ direction, direction), 0,
                                atol=1e-12)
+
+
+def test_a_push_that_turned_the_lever_the_other_way_is_made_again_with_the_lever_half_turned(
+        tmp_path):
+    """The home lever points forward and is lifted; the lab's model fits it as well turned
+    half a turn about the handle's long axis, and so turned, the push pressed it down into its
+    stop. Seen turned the other way, the lever is taken half a turn about its long axis (the
+    way the push goes is then the other) and its primitives are made again; a push that
+    turned it the way it was to turn changes nothing."""
+    handle = trimesh.creation.box([0.018, 0.018, 0.09])
+    handle.apply_translation([0, 0, 0.045])
+    F = half_turn(handle)
+    # the handle stays where it is, and the faces across it swap
+    moved = F.multiply(handle.vertices.T).T
+    np.testing.assert_allclose(np.sort(moved, axis=0), np.sort(handle.vertices, axis=0),
+                               atol=1e-9)
+    np.testing.assert_allclose(F.multiply([0.009, 0, 0.08]), [-0.009, 0, 0.08], atol=1e-9)
+    policy, root = _tiny_policy(tmp_path)
+    handle.export(root / "lever.obj")
+    model = {"sdf": "lever.obj", "visual": "lever.obj", "parts": ["lever.obj"]}
+    policy["objects"]["lever"] = {"prompt": "the blue lever", "model": model,
+                                  "symmetry": "none", "X_WO_model": _m(RigidTransform())}
+    executor = PolicyExecutor(policy, root, q_home=Q_READY, work_dir=tmp_path / "work")
+    # the home handle, pointing forward (-x) from its hinge
+    X_start = RigidTransform(RotationMatrix.MakeYRotation(-np.pi / 2), [0.55, 0.14, 1.22])
+    axis = np.array([0.0, 1.0, 0.0])
+    wrong = X_start.multiply(RigidTransform(RotationMatrix(AngleAxis(-0.11, axis))))
+    right = X_start.multiply(RigidTransform(RotationMatrix(AngleAxis(0.4, axis))))
+    pushed = ("lever", 3, X_start, axis, 0.55)
+    p = Progress(primitive=6, pushed=pushed, poses={"lever": right}, first={"lever": X_start})
+    kept = executor._check_push(p, 1.0)
+    assert kept.flipped == () and kept.primitive == 6 and kept.pushed == ()
+    p = replace(p, poses={"lever": wrong})
+    again = executor._check_push(p, 1.0)
+    assert again.flipped == ("lever",) and again.primitive == 3 and again.pushed == ()
+    np.testing.assert_allclose(again.poses["lever"].GetAsMatrix4(),
+                               wrong.multiply(F).GetAsMatrix4(), atol=1e-12)
+    np.testing.assert_allclose(again.first["lever"].GetAsMatrix4(),
+                               X_start.multiply(F).GetAsMatrix4(), atol=1e-12)
+    # the back face the lab's push starts from is now under the handle, and the turn that
+    # tipped the lab's handle forward lifts this one
+    contact_O = np.array([0.009, 0.0, 0.08])
+    assert X_start.multiply(contact_O)[2] > X_start.multiply([0, 0, 0.08])[2]
+    assert again.first["lever"].multiply(contact_O)[2] < X_start.multiply([0, 0, 0.08])[2]
+    tip_O, tipped = np.array([0, 0, 0.09]), RigidTransform(RotationMatrix(AngleAxis(
+        0.3, np.array([0.0, -1.0, 0.0]))))  # the lab's turn on, in its own frame
+    before = again.first["lever"].multiply(tip_O)[2]
+    after = again.first["lever"].multiply(tipped).multiply(tip_O)[2]
+    assert after > before
+    assert X_start.multiply(tipped).multiply(tip_O)[2] < X_start.multiply(tip_O)[2]
+    # once only
+    twice = executor._check_push(replace(again, primitive=6, pushed=pushed), 1.0)
+    assert twice.flipped == ("lever",) and twice.primitive == 6
+    assert WRONG_WAY < 0.11

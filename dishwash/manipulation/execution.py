@@ -90,6 +90,14 @@ PUSH_FURTHER = 1.15  # of the demonstrated turn of a pushed lever
 # A push returns a hinged object to its rest when the demonstration's ends nearer the rest
 # than this fraction of the way from its start (`push_turn`)
 RETURNS = 0.5
+# rad: a push that turned its object at least this far the other way from the turn it was to
+# make (seen at the next look) pushed it as the wrong one of two poses ICP cannot tell apart:
+# a box-shaped handle fits its model as well turned half a turn about its long axis, and
+# the two turn the hinge opposite ways. The home kitchen's lever points forward and is
+# lifted; the lab's model, posed on it nearest the lab's own upright pose, was pressed down
+# into its stop (0.03 to -0.08 rad, stop 46). The object is then taken half a turn about
+# that axis from how it is seen, and pushed again (once).
+WRONG_WAY = 0.05
 MIN_OPENING = 0.003  # m: a hand closed further than this holds nothing
 # m the hand opens wider than what it holds to let go (each finger 6 mm clear of it), not
 # as wide as it came in: cup seeds 3, 4, 5 and 9 (stop 21) let go of a pinch of the wall by
@@ -212,6 +220,16 @@ def push_turn(shown: list[RigidTransform], X_start_now: RigidTransform,
     if abs(turned) < 1e-3 or abs(turned - to_rest) > RETURNS * abs(to_rest):
         return PUSH_FURTHER
     return min(hinge_turn(X_start_now, X_rest_now, axis) / turned, 1.0)
+
+
+def half_turn(mesh: trimesh.Trimesh) -> RigidTransform:
+    """X_OF: the object frame turned half a turn about the model's long axis (its vertices'
+    principal direction) through their centroid."""
+    v = np.asarray(mesh.vertices, float)
+    c = v.mean(axis=0)
+    axis = np.linalg.svd(v - c, full_matrices=False)[2][0]
+    R = RotationMatrix(AngleAxis(np.pi, axis))
+    return RigidTransform(R, c - R.multiply(c))
 
 
 def _turn(X_from: RigidTransform, X_to: RigidTransform) -> np.ndarray:
@@ -437,6 +455,11 @@ class Progress:
     first: dict = field(default_factory=dict)  # each object's pose when first perceived
     previous: dict = field(default_factory=dict)  # last PoseEstimates
     environment: tuple = ()  # MeshBody of the reconstructed environment
+    # objects taken half a turn about their long axis from how they are seen (`WRONG_WAY`)
+    flipped: tuple = ()
+    # the last push: (object, its make contact's index, its latched pose, the hinge axis in
+    # that pose's frame, the turn it was to make), checked at the next look (`_check_push`)
+    pushed: tuple = ()
     # {reference: X_delta} of what each set-down is on, found here (`vision.support`), and
     # {reference: why} of those not found
     supports: dict = field(default_factory=dict)
@@ -485,6 +508,8 @@ class PolicyExecutor(LeafSystem):
         self._work = Path(work_dir) if work_dir else Path(tempfile.mkdtemp(prefix="dishwash-"))
         self._meshes = {o: trimesh.load(self._root / v["model"]["visual"], force="mesh")
                         for o, v in policy["objects"].items()}
+        self._half = {o: half_turn(m) for o, m in self._meshes.items()
+                      if not holds_object(o) and len(m.vertices) >= 3}
         self._parts = {o: tuple(str(self._root / p) for p in v["model"]["parts"])
                        for o, v in policy["objects"].items()}
         self._demo_refs = {"water": matrix(policy["objects"]["outlet"]["X_WO_model"]),
@@ -675,8 +700,10 @@ class PolicyExecutor(LeafSystem):
         if missing:
             return self._fail(context, p, t, "pose_estimation", "; ".join(missing.values()))
         poses = {**{o: X for o, X in p.poses.items() if o in IN_ENVIRONMENT},
-                 **{o: e.X_WO for o, e in scene.poses.items()}}
+                 **{o: e.X_WO.multiply(self._half[o]) if o in p.flipped else e.X_WO
+                    for o, e in scene.poses.items()}}
         p = replace(p, poses=poses, previous=dict(scene.poses), first={**poses, **p.first})
+        p = self._check_push(p, t)
         if not p.environment:
             # The frames of the survey, fused in a signed distance volume: each voxel
             # averages every camera's every frame, and a camera that sees through a voxel
@@ -720,6 +747,26 @@ class PolicyExecutor(LeafSystem):
                          f"{len(files.parts)} convex parts, {len(unseen)} unseen")
         return p.logged(t, "perceived " + ", ".join(
             f"{o} at {np.round(X.translation(), 3).tolist()}" for o, X in poses.items()))
+
+    def _check_push(self, p: Progress, t: float) -> Progress:
+        """After a push, the pushed object as seen now: turned the other way from the turn
+        it was to make (`WRONG_WAY`), it is taken half a turn about its long axis from how
+        it is seen (`half_turn`) and its primitives are made again from its make contact."""
+        if not p.pushed:
+            return p
+        obj, k, X_start, axis, turn = p.pushed
+        p = replace(p, pushed=())
+        if obj not in p.poses or obj in p.flipped or obj not in self._half:
+            return p
+        turned = hinge_turn(X_start, p.poses[obj], axis)
+        if turned * np.sign(turn) > -WRONG_WAY:
+            return p
+        F = self._half[obj]
+        p = replace(p, flipped=(*p.flipped, obj), poses={**p.poses, obj: p.poses[obj].multiply(F)},
+                    first={**p.first, obj: p.first[obj].multiply(F)}, primitive=k)
+        return p.logged(t, f"the push turned the {obj} {turned:+.3f} rad, the other way from "
+                        f"the {turn:+.3f} it was to turn: it is taken half a turn about its "
+                        "long axis from how it is seen, and pushed again")
 
     def _find_supports(self, p: Progress, t: float, points: np.ndarray) -> Progress:
         """What each set-down of the policy is on, found in this scene's environment points
@@ -941,4 +988,11 @@ class PolicyExecutor(LeafSystem):
             stream=self._stream_body(p, obj, poses),
             min_duration=float(prim["end"]) - float(prim["start"]),
             label=f"{obj}: maintain the contact")
-        return replace(p, phase="follow", primitive=k, step=p.step + 1, request=request)
+        pushed = p.pushed
+        if not holds_object(obj) and len(poses) > 1:
+            axis = hinge_axis([q.X_WO for q in poses])
+            if axis is not None:
+                pushed = (obj, k - 1, poses[0].X_WO, axis,
+                          hinge_turn(poses[0].X_WO, poses[-1].X_WO, axis))
+        return replace(p, phase="follow", primitive=k, step=p.step + 1, request=request,
+                       pushed=pushed)
