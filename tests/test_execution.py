@@ -13,7 +13,7 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import DiagramBuilder
 
 from dishwash.manipulation.execution import (
-    WRONG_WAY,
+    SHORT,
     PlanRequest,
     PolicyExecutor,
     Progress,
@@ -1374,13 +1374,13 @@ def test_a_join_takes_the_way_that_sweeps_the_hand_least(tmp_path):
                                atol=1e-12)
 
 
-def test_a_push_that_turned_the_lever_the_other_way_is_made_again_with_the_lever_half_turned(
+def test_a_push_that_turned_the_lever_short_is_made_again_with_the_lever_half_turned(
         tmp_path):
     """The home lever points forward and is lifted; the lab's model fits it as well turned
     half a turn about the handle's long axis, and so turned, the push pressed it down into its
-    stop. Seen turned the other way, the lever is taken half a turn about its long axis (the
-    way the push goes is then the other) and its primitives are made again; a push that
-    turned it the way it was to turn changes nothing."""
+    stop. Seen turned short of the turn it was to make (or the other way), the lever is taken
+    half a turn about its long axis (the way the push goes is then the other) and its
+    primitives are made again; a push that turned it as far as it was to changes nothing."""
     handle = trimesh.creation.box([0.018, 0.018, 0.09])
     handle.apply_translation([0, 0, 0.045])
     F = half_turn(handle)
@@ -1398,12 +1398,15 @@ def test_a_push_that_turned_the_lever_the_other_way_is_made_again_with_the_lever
     # the home handle, pointing forward (-x) from its hinge
     X_start = RigidTransform(RotationMatrix.MakeYRotation(-np.pi / 2), [0.55, 0.14, 1.22])
     axis = np.array([0.0, 1.0, 0.0])
-    wrong = X_start.multiply(RigidTransform(RotationMatrix(AngleAxis(-0.11, axis))))
-    right = X_start.multiply(RigidTransform(RotationMatrix(AngleAxis(0.4, axis))))
+    short = X_start.multiply(RigidTransform(RotationMatrix(AngleAxis(0.11, axis))))
+    back = X_start.multiply(RigidTransform(RotationMatrix(AngleAxis(-0.11, axis))))
+    right = X_start.multiply(RigidTransform(RotationMatrix(AngleAxis(0.5, axis))))
     pushed = ("lever", 3, X_start, axis, 0.55)
     p = Progress(primitive=6, pushed=pushed, poses={"lever": right}, first={"lever": X_start})
     kept = executor._check_push(p, 1.0)
     assert kept.flipped == () and kept.primitive == 6 and kept.pushed == ()
+    assert executor._check_push(replace(p, poses={"lever": back}), 1.0).flipped == ("lever",)
+    wrong = short
     p = replace(p, poses={"lever": wrong})
     again = executor._check_push(p, 1.0)
     assert again.flipped == ("lever",) and again.primitive == 3 and again.pushed == ()
@@ -1425,4 +1428,4 @@ def test_a_push_that_turned_the_lever_the_other_way_is_made_again_with_the_lever
     # once only
     twice = executor._check_push(replace(again, primitive=6, pushed=pushed), 1.0)
     assert twice.flipped == ("lever",) and twice.primitive == 6
-    assert WRONG_WAY < 0.11
+    assert 0.11 < SHORT * 0.55 < 0.5

@@ -90,14 +90,16 @@ PUSH_FURTHER = 1.15  # of the demonstrated turn of a pushed lever
 # A push returns a hinged object to its rest when the demonstration's ends nearer the rest
 # than this fraction of the way from its start (`push_turn`)
 RETURNS = 0.5
-# rad: a push that turned its object at least this far the other way from the turn it was to
-# make (seen at the next look) pushed it as the wrong one of two poses ICP cannot tell apart:
-# a box-shaped handle fits its model as well turned half a turn about its long axis, and
-# the two turn the hinge opposite ways. The home kitchen's lever points forward and is
-# lifted; the lab's model, posed on it nearest the lab's own upright pose, was pressed down
-# into its stop (0.03 to -0.08 rad, stop 46). The object is then taken half a turn about
-# that axis from how it is seen, and pushed again (once).
-WRONG_WAY = 0.05
+# A push that turned its object less than this fraction of the turn it was to make (seen at
+# the next look) pushed it as the wrong one of two poses ICP cannot tell apart: a box-shaped
+# handle fits its model as well turned half a turn about its long axis, and the two turn
+# the hinge opposite ways. The home kitchen's lever points forward and is lifted; posed as
+# the lab's lever tipped forward (the perceived turns are kept about the lab's hinge axis,
+# `perception.on_hinge`), the lab's turn on pressed it down into its stop (0.03 to -0.08
+# rad, stop 46), a turn the way the push went, 0.11 rad of the 0.63 it was to make. The
+# object is then taken half a turn about that axis from how it is seen, and pushed again
+# (once). Every lab push turned the lever as far as shown, or further (`PUSH_FURTHER`).
+SHORT = 0.5
 MIN_OPENING = 0.003  # m: a hand closed further than this holds nothing
 # m the hand opens wider than what it holds to let go (each finger 6 mm clear of it), not
 # as wide as it came in: cup seeds 3, 4, 5 and 9 (stop 21) let go of a pinch of the wall by
@@ -455,7 +457,7 @@ class Progress:
     first: dict = field(default_factory=dict)  # each object's pose when first perceived
     previous: dict = field(default_factory=dict)  # last PoseEstimates
     environment: tuple = ()  # MeshBody of the reconstructed environment
-    # objects taken half a turn about their long axis from how they are seen (`WRONG_WAY`)
+    # objects taken half a turn about their long axis from how they are seen (`SHORT`)
     flipped: tuple = ()
     # the last push: (object, its make contact's index, its latched pose, the hinge axis in
     # that pose's frame, the turn it was to make), checked at the next look (`_check_push`)
@@ -749,24 +751,27 @@ class PolicyExecutor(LeafSystem):
             f"{o} at {np.round(X.translation(), 3).tolist()}" for o, X in poses.items()))
 
     def _check_push(self, p: Progress, t: float) -> Progress:
-        """After a push, the pushed object as seen now: turned the other way from the turn
-        it was to make (`WRONG_WAY`), it is taken half a turn about its long axis from how
-        it is seen (`half_turn`) and its primitives are made again from its make contact."""
+        """After a push, the pushed object as seen now: turned less than SHORT of the turn
+        it was to make, it is taken half a turn about its long axis from how it is seen
+        (`half_turn`) and its primitives are made again from its make contact."""
         if not p.pushed:
             return p
         obj, k, X_start, axis, turn = p.pushed
         p = replace(p, pushed=())
-        if obj not in p.poses or obj in p.flipped or obj not in self._half:
+        if obj not in p.poses:
             return p
         turned = hinge_turn(X_start, p.poses[obj], axis)
-        if turned * np.sign(turn) > -WRONG_WAY:
+        p = p.logged(t, f"the push turned the {obj} {turned:+.3f} rad of the {turn:+.3f} it "
+                     "was to turn")
+        if turned * np.sign(turn) >= SHORT * abs(turn) or obj in p.flipped \
+                or obj not in self._half:
             return p
         F = self._half[obj]
-        p = replace(p, flipped=(*p.flipped, obj), poses={**p.poses, obj: p.poses[obj].multiply(F)},
-                    first={**p.first, obj: p.first[obj].multiply(F)}, primitive=k)
-        return p.logged(t, f"the push turned the {obj} {turned:+.3f} rad, the other way from "
-                        f"the {turn:+.3f} it was to turn: it is taken half a turn about its "
-                        "long axis from how it is seen, and pushed again")
+        p = replace(p, flipped=(*p.flipped, obj), primitive=k,
+                    poses={**p.poses, obj: p.poses[obj].multiply(F)},
+                    first={**p.first, obj: p.first[obj].multiply(F)})
+        return p.logged(t, f"the {obj} is taken half a turn about its long axis from how it "
+                        "is seen (the push turned it short), and pushed again")
 
     def _find_supports(self, p: Progress, t: float, points: np.ndarray) -> Progress:
         """What each set-down of the policy is on, found in this scene's environment points
