@@ -14,9 +14,10 @@ latched start pose (lifted from where it stands here), through the water outlet 
 water touches it (by the outlet's position only), to what it is set down on: the piece of
 the demonstration's environment model under it there (the drying rack), found again in
 this scene's (`vision.support`); between two references the object is blended in time
-between the poses each gives. A pushed lever
-turns about its hinge, a little further than shown, except back to its rest: there the
-push ends where the lever was first perceived, never further than shown.
+between the poses each gives. A pushed lever turns about its hinge, a little further than
+shown, except back to its rest: there the push ends where the lever was first perceived,
+never further than shown. A push that turned it short is made again with the lever taken
+half a turn about its long axis (`SHORT`).
 The state (current primitive and step, latched poses, the reconstructed scene, the chosen
 grasp, a failure) is abstract and changes only in discrete events, so everything between
 this system and the FrankaPdCommand is computed once per step.
