@@ -1428,4 +1428,4 @@ def test_a_push_that_turned_the_lever_short_is_made_again_with_the_lever_half_tu
     # once only
     twice = executor._check_push(replace(again, primitive=6, pushed=pushed), 1.0)
     assert twice.flipped == ("lever",) and twice.primitive == 6
-    assert 0.11 < SHORT * 0.55 < 0.5
+    assert 0.029 / 0.707 < SHORT < 0.412 / 0.699  # the home lever, fork seed 7's (stop 47)

@@ -97,10 +97,12 @@ RETURNS = 0.5
 # the hinge opposite ways. The home kitchen's lever points forward and is lifted; posed as
 # the lab's lever tipped forward (the perceived turns are kept about the lab's hinge axis,
 # `perception.on_hinge`), the lab's turn on pressed it down into its stop (0.03 to -0.08
-# rad, stop 46), a turn the way the push went, 0.11 rad of the 0.63 it was to make. The
-# object is then taken half a turn about that axis from how it is seen, and pushed again
-# (once). Every lab push turned the lever as far as shown, or further (`PUSH_FURTHER`).
-SHORT = 0.5
+# rad, stop 46), a turn the way the push went: seen at the next look, 0.029 rad of the 0.707
+# it was to make (4 %). The object is then taken half a turn about that axis from how it is
+# seen, and pushed again (once). Lab pushes that turned the water on were seen to turn the
+# lever 59 % (fork seed 7) and 85 % (cup seed 1) of their turn; pushed again half-turned,
+# the home lever 83 % (stop 47).
+SHORT = 0.25
 MIN_OPENING = 0.003  # m: a hand closed further than this holds nothing
 # m the hand opens wider than what it holds to let go (each finger 6 mm clear of it), not
 # as wide as it came in: cup seeds 3, 4, 5 and 9 (stop 21) let go of a pinch of the wall by
