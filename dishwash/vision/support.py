@@ -26,8 +26,8 @@ from dishwash.vision.pose import REG, _one_thread
 CELL = 0.01  # m: the height maps' cells
 # cells: each height map's cell takes the highest of its neighbours this far round. The
 # rack's rails are 8 mm thick; the home kitchen's rack is 2 cm narrower than the lab's, and
-# ungrown, its rails met the lab's nowhere (the best match was elsewhere, 0.62, against 0.83
-# grown by 2 cells at the home rack)
+# ungrown, their rails met nowhere (in the tests' kitchens the best match was elsewhere,
+# 0.62, against 0.83 grown by 2 cells at the home rack)
 GROW = 2
 RADIUS = 0.2  # m: the template's disc round the set-down (a rack is some 30 cm across)
 BELOW, ABOVE = 0.08, 0.15  # m: the template's heights kept below and above the set-down
@@ -39,9 +39,13 @@ TIE = 0.05
 RISE = 0.03  # m: what stands this far above the surface round it is matched by ICP (the rails)
 UNDER = 0.06  # m round the set-down where the surface it rests on is measured
 ICP_THRESHOLDS = (0.03, 0.015)  # m: ICP's correspondence distance, coarse then fine
-MIN_SCORE = 0.6  # the correlation below which the support is not there (0.43 in a kitchen
-# without its rack, 0.78-0.83 where it is, for the three lab policies in the lab and at home)
-MIN_FITNESS = 0.25  # of the template's raised points, a raised scene point within FIT_DISTANCE
+# The correlation, and the fraction of the template's raised points with a raised scene point
+# within FIT_DISTANCE after the match, below which the support is not there. Where it is:
+# 0.776-0.801 and 29-52 % for the three lab policies in the lab and at home (stop 47; 0.83
+# and more, 87 % and more, in the tests' kitchens); in the tests' kitchens without a rack,
+# 0.43 and 0 %.
+MIN_SCORE = 0.6
+MIN_FITNESS = 0.1
 FIT_DISTANCE = 0.01  # m
 
 
@@ -49,7 +53,7 @@ FIT_DISTANCE = 0.01  # m
 class SupportEstimate:
     X_delta: RigidTransform  # maps the template (demonstration, W) onto this scene (W)
     score: float  # the height maps' correlation at the match
-    fitness: float  # the template's points with a scene point within FIT_DISTANCE
+    fitness: float  # its raised points with a raised scene point within FIT_DISTANCE
 
     @property
     def ok(self) -> bool:
