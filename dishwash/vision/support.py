@@ -41,7 +41,7 @@ UNDER = 0.06  # m round the set-down where the surface it rests on is measured
 ICP_THRESHOLDS = (0.03, 0.015)  # m: ICP's correspondence distance, coarse then fine
 # The correlation, and the fraction of the template's raised points with a raised scene point
 # within FIT_DISTANCE after the match, below which the support is not there. Where it is:
-# 0.776-0.801 and 29-52 % for the three lab policies in the lab and at home (stop 47; 0.83
+# 0.76-0.80 and 25-52 % for the three lab policies in the lab and at home (stop 47; 0.83
 # and more, 87 % and more, in the tests' kitchens); in the tests' kitchens without a rack,
 # 0.43 and 0 %.
 MIN_SCORE = 0.6
