@@ -525,15 +525,17 @@ class PolicyExecutor(LeafSystem):
         cloud = policy.get("environment", {}).get("cloud")
         self._primitives = carried(policy["primitives"], supports=bool(cloud))
         self._supports = {}
+        downs = {k: d for k, q in enumerate(self._primitives)
+                 if (d := set_down_event(q)) is not None}
         env = np.asarray(o3d.io.read_point_cloud(str(self._root / cloud)).points) \
-            if cloud and any(set_down_event(q) is not None for q in self._primitives) else None
-        for k, prim in enumerate(self._primitives):
-            down = set_down_event(prim)
-            if down is not None and env is None:
+            if cloud and downs else None
+        for k, down in downs.items():
+            prim = self._primitives[k]
+            if env is None:
                 logger.warning("the policy has no environment cloud (learned before it had "
                                "one): the %s is set down where the demonstration set it down, "
                                "in the world", prim["object"])
-            elif down is not None:
+            else:
                 c = matrix(prim["parameters"]["events"][down]["X_WO"]).translation()
                 self._supports[support_reference(k)] = (prim["object"], c,
                                                         support_template(env, c))
