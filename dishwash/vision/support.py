@@ -185,8 +185,9 @@ def find_support(template: np.ndarray, scene: np.ndarray, center, cell: float = 
                                       REG.ICPConvergenceCriteria(max_iteration=50))
         X_icp = _upright(np.asarray(result.transformation))
     X_icp = RigidTransform(X_icp.rotation(), [*X_icp.translation()[:2], 0.0])
-    if _fitness(raised_t, tree, X_icp) > fitness:
-        X, fitness = X_icp, _fitness(raised_t, tree, X_icp)
+    fitness_icp = _fitness(raised_t, tree, X_icp)
+    if fitness_icp > fitness:
+        X, fitness = X_icp, fitness_icp
     c_here = X.multiply(center)
     under_t = template[np.linalg.norm(template[:, :2] - center[:2], axis=1) <= UNDER]
     under_s = near[np.linalg.norm(near[:, :2] - c_here[:2], axis=1) <= UNDER]
