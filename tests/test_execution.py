@@ -140,6 +140,37 @@ def test_a_dish_is_lifted_where_it_stands_and_set_down_on_its_support_here():
                                + [0, 0, (0.15 - 0.1) / 2], atol=1e-9)
 
 
+def test_between_the_water_and_a_far_rack_the_pour_stays_by_the_water():
+    """The rack is a metre off in the new scene: the dish still stands where it stands here
+    until it is lifted, and what it does just after the rinse (a pour) stays by the water;
+    blended in time, a quarter of the way to the rack (the home kitchen, stop 47)."""
+    primitive = _maintain()
+    A = RigidTransform([0.2, -0.4, 0.9])
+    pour = RigidTransform(RotationMatrix.MakeXRotation(2.5), [0.3, 0.0, 1.0])
+    waypoints = primitive["parameters"]["waypoints"]
+    waypoints.insert(1, {"time": 1.25, "X_WO": _m(A)})  # still on the counter
+    waypoints.insert(-1, {"time": 3.5, "X_WO": _m(pour)})
+    primitive, = carried([primitive])
+    start_now = RigidTransform([0.25, 0.45, 0.86])
+    C_demo = RigidTransform([0.33, 0.5, 0.9])
+    rack = RigidTransform([0.0, -1.0, -0.04])
+    outlet_now = RigidTransform([0.34, 0.12, 1.13])
+    refs_now = {"environment": RigidTransform(), "water": outlet_now, "outlet": outlet_now,
+                "support0": rack.multiply(C_demo)}
+    refs_demo = {"environment": RigidTransform(), "water": OUTLET_DEMO, "outlet": OUTLET_DEMO,
+                 "support0": C_demo}
+    poses = object_trajectory(primitive, start_now, refs_now, refs_demo, "none")
+    at = {k.time: k.X_WO for k in poses}
+    np.testing.assert_allclose(at[1.25].translation(), start_now.translation(), atol=1e-9)
+    np.testing.assert_allclose(at[1.5].translation(), start_now.translation() + [0, 0, 0.1],
+                               atol=1e-9)
+    by_water = pour.translation() + outlet_now.translation() - OUTLET_DEMO.translation()
+    assert np.linalg.norm(at[3.5].translation() - by_water) < 0.02
+    np.testing.assert_allclose(at[3.5].rotation().matrix(), pour.rotation().matrix(), atol=1e-9)
+    np.testing.assert_allclose(at[5.0].translation(), rack.multiply(C_demo).translation(),
+                               atol=1e-9)
+
+
 def test_the_outlets_orientation_does_not_turn_the_dish():
     """The outlet is followed by its position: the stream falls straight down however the
     spout was posed (perceived 86 degrees off, it had the bowl rinsed upside down)."""

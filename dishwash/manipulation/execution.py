@@ -13,8 +13,9 @@ carried into this scene by the reference objects it touched there: from the obje
 latched start pose (lifted from where it stands here), through the water outlet while the
 water touches it (by the outlet's position only), to what it is set down on: the piece of
 the demonstration's environment model under it there (the drying rack), found again in
-this scene's (`vision.support`); between two references the object is blended in time
-between the poses each gives. A pushed lever turns about its hinge, a little further than
+this scene's (`vision.support`); between two references the object is blended between the
+poses each gives by how far it has come from the one toward the other in the
+demonstration (`_along`). A pushed lever turns about its hinge, a little further than
 shown, except back to its rest: there the push ends where the lever was first perceived,
 never further than shown. A push that turned it short is made again with the lever taken
 half a turn about its long axis (`SHORT`).
@@ -159,16 +160,22 @@ STREAM_RADIUS, STREAM_LENGTH = 0.02, 0.6
 
 
 def _anchors(params: dict, X_start_now: RigidTransform, X_start_demo: RigidTransform,
-             references_now: dict, references_demo: dict) -> list[tuple[float, RigidTransform]]:
-    """(time, X_delta) at the primitive's start and at each contact event whose reference is
-    known in both scenes: X_now = X_delta X_demo there (a shift only, for POSITION_ONLY)."""
-    out = [(None, X_start_now.multiply(X_start_demo.inverse()))]
+             references_now: dict, references_demo: dict) -> list[tuple]:
+    """(time, X_delta, where the object was then in the demonstration) at the primitive's
+    start and at each contact event whose reference is known in both scenes: X_now =
+    X_delta X_demo there (a shift only, for POSITION_ONLY). An event whose reference is None
+    (a held object lifted off where it stood) has X_delta None: the offset before it holds
+    up to it (`object_trajectory`)."""
+    out = [(None, X_start_now.multiply(X_start_demo.inverse()), X_start_demo.translation())]
     for e in params.get("events", []):
-        ref = e.get("reference")
-        if ref in references_now and ref in references_demo:
+        ref = e.get("reference", "")
+        where = matrix(e["X_WO"]).translation() if "X_WO" in e else None
+        if ref is None:
+            out.append((float(e["time"]), None, where))
+        elif ref in references_now and ref in references_demo:
             now, demo = references_now[ref], references_demo[ref]
             out.append((float(e["time"]), RigidTransform(now.translation() - demo.translation())
-                        if ref in POSITION_ONLY else now.multiply(demo.inverse())))
+                        if ref in POSITION_ONLY else now.multiply(demo.inverse()), where))
     return out
 
 
@@ -261,6 +268,23 @@ def _principal(vectors: np.ndarray) -> np.ndarray | None:
     return np.linalg.svd(vectors, full_matrices=False)[2][0]
 
 
+def _along(demo: list, a0: tuple, a1: tuple, X: RigidTransform, t: float) -> float:
+    """How far (0 to 1) the demonstrated pose X at time t has come from where the object was
+    at anchor a0 toward where it was at a1 (`_anchors`), by inverse-distance weighting
+    (power 2) of the two places: near either it moves as it did relative to that one (by
+    time where the two are one place). Blended in time, a pour just after the rinse was
+    pulled a quarter of the way to a rack a metre off, and the dish slid 26 cm along the
+    counter before it was lifted (the home kitchen, stop 47)."""
+    times = [s for s, _ in demo]
+    p = np.array([Y.translation() for _, Y in demo])
+    at = [a[2] if a[2] is not None else
+          np.array([np.interp(a[0], times, p[:, i]) for i in range(3)]) for a in (a0, a1)]
+    d0, d1 = (float(np.sum((X.translation() - c) ** 2)) for c in at)
+    if d0 + d1 < 1e-12:
+        return (t - a0[0]) / max(a1[0] - a0[0], 1e-9)
+    return d0 / (d0 + d1)
+
+
 def object_trajectory(primitive: dict, X_WO_now: RigidTransform, references_now: dict,
                       references_demo: dict, symmetry: str, hinged: bool = False,
                       rest: tuple | None = None) -> list[KeyPose]:
@@ -281,8 +305,11 @@ def object_trajectory(primitive: dict, X_WO_now: RigidTransform, references_now:
     X_demo0 = demo[0][1]
     X_now0 = _symmetric_match(X_WO_now, X_demo0) if symmetry == "z" else X_WO_now
     anchors = _anchors(params, X_now0, X_demo0, references_now, references_demo)
-    anchors[0] = (start, anchors[0][1])
+    anchors[0] = (start, *anchors[0][1:])
     anchors.sort(key=lambda a: a[0])
+    for i in range(1, len(anchors)):  # lifted off where it stood: held there up to then
+        if anchors[i][1] is None:
+            anchors[i] = (anchors[i][0], anchors[i - 1][1], anchors[i][2])
     times = [a[0] for a in anchors]
     events = params.get("events", [])
     out = []
@@ -292,8 +319,9 @@ def object_trajectory(primitive: dict, X_WO_now: RigidTransform, references_now:
             X_now = anchors[-1][1].multiply(X)
         else:  # between the poses the two references give (a blend of the offsets
             # themselves would turn about the world's origin, swinging the object away)
-            (t0, D0), (t1, D1) = anchors[k], anchors[k + 1]
-            X_now = interpolate(D0.multiply(X), D1.multiply(X), (t - t0) / max(t1 - t0, 1e-9))
+            D0, D1 = anchors[k][1], anchors[k + 1][1]
+            X_now = interpolate(D0.multiply(X), D1.multiply(X),
+                                _along(demo, anchors[k], anchors[k + 1], X, t))
         out.append(KeyPose(t, X_now, _touching(events, t, params.get("contact_set_start", []))))
     out[0] = KeyPose(out[0].time, X_now0, out[0].touching)
     return out
