@@ -33,9 +33,12 @@ RADIUS = 0.2  # m: the template's disc round the set-down (a rack is some 30 cm 
 BELOW, ABOVE = 0.08, 0.15  # m: the template's heights kept below and above the set-down
 YAW_STEP = 10.0  # degrees between the template's turns
 # Matches this close to the best count as the best, and the smallest turn of them wins: a
-# rack looks much the same turned a quarter or half a turn (the lab policies' template
-# matched the lab's own rack at 0.787 unturned and 0.797-0.815 turned half a turn)
-TIE = 0.05
+# rack looks much the same turned a quarter or half a turn. The lab policies' templates
+# matched the lab's own rack at 0.787-0.801 unturned and 0.797-0.831 turned half a turn; on
+# cup seed 2's survey, at 0.698-0.718 unturned and 0.736-0.761 turned a quarter turn (its
+# rails fit as well either way, 35 % and 38 %), and at 0.05 the cup was to be set down
+# turned 90 degrees, which no arm configuration reached (stop 48)
+TIE = 0.1
 RISE = 0.03  # m: what stands this far above the surface round it is matched by ICP (the rails)
 UNDER = 0.06  # m round the set-down where the surface it rests on is measured
 ICP_THRESHOLDS = (0.03, 0.015)  # m: ICP's correspondence distance, coarse then fine
