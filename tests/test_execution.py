@@ -110,6 +110,17 @@ def test_the_trajectory_follows_the_references_of_the_new_scene():
     assert poses[1].touching == ("environment",)  # the instant it lifts off
 
 
+def _rack_refs(rack: RigidTransform, C_demo: RigidTransform, outlet_now: RigidTransform
+               ) -> tuple[dict, dict]:
+    """(references now, in the demonstration) with the support `rack` (X_delta) under the
+    demonstration's set-down C_demo and the outlet at outlet_now."""
+    refs_now = {"environment": RigidTransform(), "water": outlet_now, "outlet": outlet_now,
+                "support0": rack.multiply(C_demo)}
+    refs_demo = {"environment": RigidTransform(), "water": OUTLET_DEMO, "outlet": OUTLET_DEMO,
+                 "support0": C_demo}
+    return refs_now, refs_demo
+
+
 def test_a_dish_is_lifted_where_it_stands_and_set_down_on_its_support_here():
     """In another kitchen the dish stands elsewhere and the rack is elsewhere: it is lifted
     from where it stands (not from where the demonstration lifted it) and set down on the
@@ -121,10 +132,7 @@ def test_a_dish_is_lifted_where_it_stands_and_set_down_on_its_support_here():
     start_now = RigidTransform([0.25, 0.45, 0.86])  # on the other side of the sink
     rack = RigidTransform(RotationMatrix.MakeZRotation(0.1), [0.0, -1.0, -0.04])  # X_delta
     C_demo = RigidTransform([0.33, 0.5, 0.9])
-    refs_now = {"environment": RigidTransform(), "water": OUTLET_DEMO, "outlet": OUTLET_DEMO,
-                "support0": rack.multiply(C_demo)}
-    refs_demo = {"environment": RigidTransform(), "water": OUTLET_DEMO, "outlet": OUTLET_DEMO,
-                 "support0": C_demo}
+    refs_now, refs_demo = _rack_refs(rack, C_demo, OUTLET_DEMO)
     poses = object_trajectory(primitive, start_now, refs_now, refs_demo, "none")
     # set down on the rack here, turned with it
     np.testing.assert_allclose(poses[-1].X_WO.GetAsMatrix4(),
@@ -155,10 +163,7 @@ def test_between_the_water_and_a_far_rack_the_pour_stays_by_the_water():
     C_demo = RigidTransform([0.33, 0.5, 0.9])
     rack = RigidTransform([0.0, -1.0, -0.04])
     outlet_now = RigidTransform([0.34, 0.12, 1.13])
-    refs_now = {"environment": RigidTransform(), "water": outlet_now, "outlet": outlet_now,
-                "support0": rack.multiply(C_demo)}
-    refs_demo = {"environment": RigidTransform(), "water": OUTLET_DEMO, "outlet": OUTLET_DEMO,
-                 "support0": C_demo}
+    refs_now, refs_demo = _rack_refs(rack, C_demo, outlet_now)
     poses = object_trajectory(primitive, start_now, refs_now, refs_demo, "none")
     at = {k.time: k.X_WO for k in poses}
     np.testing.assert_allclose(at[1.25].translation(), start_now.translation(), atol=1e-9)
