@@ -268,20 +268,17 @@ def _principal(vectors: np.ndarray) -> np.ndarray | None:
     return np.linalg.svd(vectors, full_matrices=False)[2][0]
 
 
-def _along(demo: list, a0: tuple, a1: tuple, X: RigidTransform, t: float) -> float:
-    """How far (0 to 1) the demonstrated pose X at time t has come from where the object was
-    at anchor a0 toward where it was at a1 (`_anchors`), by inverse-distance weighting
-    (power 2) of the two places: near either it moves as it did relative to that one (by
-    time where the two are one place). Blended in time, a pour just after the rinse was
-    pulled a quarter of the way to a rack a metre off, and the dish slid 26 cm along the
-    counter before it was lifted (the home kitchen, stop 47)."""
-    times = [s for s, _ in demo]
-    p = np.array([Y.translation() for _, Y in demo])
-    at = [a[2] if a[2] is not None else
-          np.array([np.interp(a[0], times, p[:, i]) for i in range(3)]) for a in (a0, a1)]
-    d0, d1 = (float(np.sum((X.translation() - c) ** 2)) for c in at)
+def _along(c0: np.ndarray, c1: np.ndarray, p: np.ndarray, in_time: float) -> float:
+    """How far (0 to 1) the demonstrated position p has come from c0, where the object was at
+    one anchor, toward c1, where it was at the next (`_anchors`), by inverse-distance
+    weighting (power 2) of the two places: near either it moves as it did relative to that
+    one (`in_time`, the fraction of the time between them, where the two are one place).
+    Blended in time, a pour just after the rinse was pulled a quarter of the way to a rack a
+    metre off, and the dish slid 26 cm along the counter before it was lifted (the home
+    kitchen, stop 47)."""
+    d0, d1 = float(np.sum((p - c0) ** 2)), float(np.sum((p - c1) ** 2))
     if d0 + d1 < 1e-12:
-        return (t - a0[0]) / max(a1[0] - a0[0], 1e-9)
+        return in_time
     return d0 / (d0 + d1)
 
 
@@ -310,6 +307,10 @@ def object_trajectory(primitive: dict, X_WO_now: RigidTransform, references_now:
     for i in range(1, len(anchors)):  # lifted off where it stood: held there up to then
         if anchors[i][1] is None:
             anchors[i] = (anchors[i][0], anchors[i - 1][1], anchors[i][2])
+    demo_times = [s for s, _ in demo]
+    demo_p = np.array([Y.translation() for _, Y in demo])
+    anchors = [(s, D, c if c is not None else np.array(
+        [np.interp(s, demo_times, demo_p[:, i]) for i in range(3)])) for s, D, c in anchors]
     times = [a[0] for a in anchors]
     events = params.get("events", [])
     out = []
@@ -319,9 +320,9 @@ def object_trajectory(primitive: dict, X_WO_now: RigidTransform, references_now:
             X_now = anchors[-1][1].multiply(X)
         else:  # between the poses the two references give (a blend of the offsets
             # themselves would turn about the world's origin, swinging the object away)
-            D0, D1 = anchors[k][1], anchors[k + 1][1]
-            X_now = interpolate(D0.multiply(X), D1.multiply(X),
-                                _along(demo, anchors[k], anchors[k + 1], X, t))
+            (t0, D0, c0), (t1, D1, c1) = anchors[k], anchors[k + 1]
+            X_now = interpolate(D0.multiply(X), D1.multiply(X), _along(
+                c0, c1, X.translation(), (t - t0) / max(t1 - t0, 1e-9)))
         out.append(KeyPose(t, X_now, _touching(events, t, params.get("contact_set_start", []))))
     out[0] = KeyPose(out[0].time, X_now0, out[0].touching)
     return out
