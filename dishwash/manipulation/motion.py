@@ -51,6 +51,10 @@ FILL_DEPTH = 3  # halvings of a carried step whose joint segment collides (_fill
 # (`_backs_out`): the fingers let go where the dish stands, on the support's reconstruction
 BACK_OUT_DEPTH = 0.005
 PADDING = 0.003  # m kept between the robot and the reconstructed kitchen
+# m kept between the arm's links (below the wrist) and the reconstructed kitchen. At PADDING,
+# cup seed 3 (stop 48) rinsed its cup with fr3_link5 grazing the true sink's side wall
+# (the scorer's only kitchen contact in that stop's eight lab trials).
+ARM_PADDING = 0.013
 # m/s the hand backs out along its approach after letting go (the demonstrator's hand took
 # 1.6-1.9 s to leave the dishes). Time-optimal (8 cm in 1.3 s), with a finger still on the
 # cup's handle, the measured hand left the planned line by 18 mm sideways within 0.6 s and
@@ -138,7 +142,7 @@ class _Models:
                 self._memo.clear()
             self._memo[key] = build_planning_model(
                 X_WBase=self._X_WBase, bodies=bodies, opening=opening, touching=touching,
-                padding=PADDING, finger_padding=fingers)
+                padding=PADDING, finger_padding=fingers, arm_padding=ARM_PADDING)
         return self._memo[key]
 
 

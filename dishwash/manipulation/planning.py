@@ -21,7 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.multibody.inverse_kinematics import InverseKinematics
+from pydrake.multibody.inverse_kinematics import (
+    InverseKinematics,
+    MinimumDistanceLowerBoundConstraint,
+)
 from pydrake.solvers import MathematicalProgram, SnoptSolver, Solve, SolverOptions
 
 from dishwash.manipulation.planning_model import PLANNING_MARGIN, PlanningModel, densify
@@ -110,10 +113,16 @@ class _IkProblem:
             if turn_tolerance is not None:  # and turned about it by that much at most
                 ik.AddOrientationConstraint(world, X_WG.rotation(), model.tcp,
                                             RotationMatrix(), turn_tolerance)
-        if min_distance is not None:
-            ik.AddMinimumDistanceLowerBoundConstraint(min_distance)
         self._q = ik.q()
         self.prog: MathematicalProgram = ik.get_mutable_prog()
+        if min_distance is not None:
+            # On the checker's distances, each less its pair's padding: the arm's links keep
+            # the model's `arm_padding` where the hand keeps `padding` (a bound the same for
+            # every pair, on the plant's own distances, would hold the arm as near as the
+            # hand). `min_distance` is for the robot-environment pairs at `padding`.
+            self._checker_context = model.checker.MakeStandaloneModelContext()
+            self.prog.AddConstraint(MinimumDistanceLowerBoundConstraint(
+                model.checker, min_distance - model.padding, self._checker_context), self._q)
         fingers = model.full_q(np.zeros(7))[model.finger_indices]
         self.prog.AddBoundingBoxConstraint(fingers, fingers, self._q[model.finger_indices])
         # The pose costs pull the answer to the middle of the tolerances; the joint cost (much

@@ -62,6 +62,9 @@ SELF_PADDING = 0.001
 PLANNING_MARGIN = 0.002
 #: The hand's finger bodies.
 _FINGERS = ("fr3_leftfinger", "fr3_rightfinger")
+#: The arm's links below the wrist (the wrist, the hand and the fingers go near what the
+#: hand touches), padded by `arm_padding`.
+_ARM_LINKS = tuple(f"fr3_link{i}" for i in range(1, 7))
 #: Arm link pairs whose capsules always overlap (two joints apart).
 _NEIGHBOUR_LINKS = tuple((f"fr3_link{i}", f"fr3_link{i + 2}") for i in range(6))
 _SERIAL = Parallelism(1)
@@ -79,14 +82,15 @@ class PlanningModel:
     plant's q); `opening` (m); `padding` (m, robot-environment); `body_names` (MeshBody names
     by parent); `held_only` (the world MeshBodies only a held object is checked against);
     `reach_origin` (fr3_joint1's origin in W) and `reach` (an upper bound on the
-    distance from there to the tcp, m).
+    distance from there to the tcp, m); `arm_padding` (m, between the arm's links and the
+    environment).
     """
 
     def __init__(self, diagram: RobotDiagram, checker: SceneGraphCollisionChecker,
                  fr3: ModelInstanceIndex, hand: ModelInstanceIndex,
                  environment: ModelInstanceIndex, opening: float, padding: float,
                  body_names: dict[str, tuple[str, ...]], finger_padding: float | None = None,
-                 held_only: tuple[str, ...] = ()):
+                 held_only: tuple[str, ...] = (), arm_padding: float | None = None):
         self.diagram = diagram
         self.plant: MultibodyPlant = diagram.plant()
         self.scene_graph = diagram.scene_graph()
@@ -95,6 +99,7 @@ class PlanningModel:
         self.opening, self.padding = float(opening), float(padding)
         self.body_names = body_names
         self.finger_padding = finger_padding
+        self.arm_padding = self.padding if arm_padding is None else float(arm_padding)
         self.held_only = tuple(held_only)
         plant = self.plant
         self.tcp = plant.GetFrameByName("tcp", hand)
@@ -188,6 +193,7 @@ class PlanningModel:
         kitchen = margin + environment  # m more between the robot and the environment
         self.checker.SetPaddingAllRobotEnvironmentPairs(self.padding + kitchen)
         self.checker.SetPaddingAllRobotRobotPairs(SELF_PADDING + margin)
+        self._set_arm_padding(kitchen)
         self._set_finger_padding(kitchen)
         if held:
             world = [self.body(n) for n in self.body_names.get("world", ())
@@ -200,6 +206,17 @@ class PlanningModel:
             yield self
         finally:
             self.checker.SetPaddingMatrix(saved)
+
+    def _set_arm_padding(self, margin: float = 0.0) -> None:
+        """The arm links' own padding to the environment's bodies (but those `held_only`)."""
+        if self.arm_padding == self.padding:
+            return
+        world = [self.body(n) for n in self.body_names.get("world", ())
+                 if n not in self.held_only]
+        for link in _ARM_LINKS:
+            body = self.plant.GetBodyByName(link, self.fr3)
+            for other in world:
+                self.checker.SetPaddingBetween(body, other, self.arm_padding + margin)
 
     def _set_finger_padding(self, margin: float = 0.0) -> None:
         """The fingers' own padding to the environment's bodies, if the model has one."""
@@ -278,7 +295,8 @@ def _add_mesh_body(plant: MultibodyPlant, instance: ModelInstanceIndex, body: Me
 def build_planning_model(*, X_WBase: RigidTransform, bodies: Sequence[MeshBody],
                          opening: float = 0.08, padding: float = 0.005,
                          touching: Sequence[str] = (),
-                         finger_padding: float | None = None) -> PlanningModel:
+                         finger_padding: float | None = None,
+                         arm_padding: float | None = None) -> PlanningModel:
     """The planning model of the FR3 (base at X_WBase), its hand (fingers held at `opening`)
     and the reconstructed `bodies`: a `RobotDiagram` (continuous plant) and a
     `SceneGraphCollisionChecker` with `padding` (m) between robot and environment.
@@ -288,6 +306,9 @@ def build_planning_model(*, X_WBase: RigidTransform, bodies: Sequence[MeshBody],
     still checked against them. `finger_padding` (m, may be negative): the fingers' own
     padding to the world bodies in the checker (a pinch of a flat dish rests the fingertips
     on the reconstructed counter; `InverseKinematics`' distance constraints do not see it).
+    `arm_padding` (m, default `padding`): the arm links' own padding to the world bodies (the
+    hand must come near what it touches; the arm need not, and a reconstructed wall may stand
+    a few mm from where the true one is).
     Raises ValueError on a bad body, opening or padding.
     """
     start = time.perf_counter()
@@ -338,7 +359,8 @@ def build_planning_model(*, X_WBase: RigidTransform, bodies: Sequence[MeshBody],
         env_collision_padding=padding, self_collision_padding=SELF_PADDING)
     names = {k: tuple(r.name() for r in v) for k, v in added.items()}
     model = PlanningModel(diagram, checker, fr3, hand, environment, opening, padding, names,
-                          finger_padding, tuple(sorted(held_only)))
+                          finger_padding, tuple(sorted(held_only)), arm_padding)
+    model._set_arm_padding()
     model._set_finger_padding()
     parts = sum(len(b.parts) for b in bodies)
     logger.info("planning model: %d bodies, %d convex parts, built in %.0f ms",
