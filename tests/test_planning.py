@@ -117,6 +117,8 @@ def test_model_rejects_bad_bodies(parts_dir, wall):
         build_planning_model(X_WBase=BASE, bodies=[wall], touching=["bowl"])
     with pytest.raises(ValueError, match="opening"):
         build_planning_model(X_WBase=BASE, bodies=[], opening=0.2)
+    with pytest.raises(ValueError, match="arm_padding must be >= 0"):
+        build_planning_model(X_WBase=BASE, bodies=[], arm_padding=-0.01)
     with pytest.raises(ValueError, match="'a': held_only, but its parent is 'hand'"):
         build_planning_model(X_WBase=BASE, bodies=[MeshBody("a", (part,), parent="hand",
                                                             held_only=True)])

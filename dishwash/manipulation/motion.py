@@ -52,8 +52,9 @@ FILL_DEPTH = 3  # halvings of a carried step whose joint segment collides (_fill
 BACK_OUT_DEPTH = 0.005
 PADDING = 0.003  # m kept between the robot and the reconstructed kitchen
 # m kept between the arm's links (below the wrist) and the reconstructed kitchen. At PADDING,
-# cup seed 3 (stop 48) rinsed its cup with fr3_link5 grazing the true sink's side wall
-# (the scorer's only kitchen contact in that stop's eight lab trials).
+# cup seed 3 (stop 48) grazed the true sink's side wall with fr3_link5 while rinsing: its
+# planned path kept 3.9 mm from the reconstruction (thicker than the wall there), and the PD
+# arm ran 0.020 rad off that path (joint 1 0.014 rad behind), about 9 mm at the forearm.
 ARM_PADDING = 0.013
 # m/s the hand backs out along its approach after letting go (the demonstrator's hand took
 # 1.6-1.9 s to leave the dishes). Time-optimal (8 cm in 1.3 s), with a finger still on the

@@ -198,8 +198,10 @@ def solve_ik(model: PlanningModel, X_WG: RigidTransform, q_seed, *,
     Drake `InverseKinematics` on the model's plant: the tcp within `position_tolerance` (m) of
     X_WG's origin and `angle_tolerance` (rad) of its rotation, the plant's joint limits, the
     fingers fixed at the model's opening, a minimum signed distance of `min_distance` (m)
-    between every pair of bodies the model checks (robot-environment and robot-robot; a held
-    object counts as robot and is filtered against the hand), and a quadratic cost on the
+    between the robot and the environment (a held object counts as robot and is filtered
+    against the hand) and between robot bodies, on the model's checker's distances less each
+    pair's padding (so a pair padded more than `model.padding`, the arm's links by
+    `arm_padding`, keeps that much more), and a quadratic cost on the
     distance to q_seed. The solver starts from q_seed, then from `starts - 1` random
     configurations within the limits (all drawn from `rng` up front). Every answer is verified
     (pose error, `model.config_free`); the first that passes is returned.
@@ -208,9 +210,10 @@ def solve_ik(model: PlanningModel, X_WG: RigidTransform, q_seed, *,
     `touching=(name,)` (that body is then filtered against the hand and fingers, still checked
     against the arm), or leave the object out of the model's bodies.
 
-    The solver's distance bound is max(min_distance, model.padding + PLANNING_MARGIN) plus
-    0.5 mm of solver slack, so its answers pass the checker's padded test and can be the ends
-    of an `rrt_connect` path planned with the margin.
+    The solver's distance bound (for a pair at `model.padding`) is max(min_distance,
+    model.padding + PLANNING_MARGIN) plus 0.5 mm of solver slack, so its answers pass the
+    checker's padded test and can be the ends of an `rrt_connect` path planned with the
+    margin.
 
     `free_axis`, (p_G, a_G): a line in the tcp frame (a point, a unit direction) about which
     the tcp may turn: the answer puts that line where X_WG puts it, at any angle about it

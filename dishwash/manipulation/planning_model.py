@@ -305,16 +305,18 @@ def build_planning_model(*, X_WBase: RigidTransform, bodies: Sequence[MeshBody],
     grasped); their collisions with the hand and the fingers are filtered, the arm links are
     still checked against them. `finger_padding` (m, may be negative): the fingers' own
     padding to the world bodies in the checker (a pinch of a flat dish rests the fingertips
-    on the reconstructed counter; `InverseKinematics`' distance constraints do not see it).
-    `arm_padding` (m, default `padding`): the arm links' own padding to the world bodies (the
-    hand must come near what it touches; the arm need not, and a reconstructed wall may stand
-    a few mm from where the true one is).
+    on the reconstructed counter; `solve_ik`'s distance constraint, on the checker's padded
+    distances, sees it too). `arm_padding` (m, >= 0, default `padding`): the arm links' own
+    padding to the world bodies (below the wrist; the hand must come near what it touches,
+    the arm need not, and the PD-controlled arm leaves its planned path by up to 0.02 rad).
     Raises ValueError on a bad body, opening or padding.
     """
     start = time.perf_counter()
     bodies = tuple(bodies)
     touching = tuple(touching)
     _validate(bodies, opening, padding, touching)
+    if arm_padding is not None and arm_padding < 0:
+        raise ValueError(f"build_planning_model: arm_padding must be >= 0, got {arm_padding}")
     builder = RobotDiagramBuilder(time_step=0.0)
     plant = builder.plant()
     fr3, hand = add_fr3_and_hand(plant, X_WBase)
