@@ -120,9 +120,8 @@ class _IkProblem:
             # the model's `arm_padding` where the hand keeps `padding` (a bound the same for
             # every pair, on the plant's own distances, would hold the arm as near as the
             # hand). `min_distance` is for the robot-environment pairs at `padding`.
-            self._checker_context = model.checker.MakeStandaloneModelContext()
             self.prog.AddConstraint(MinimumDistanceLowerBoundConstraint(
-                model.checker, min_distance - model.padding, self._checker_context), self._q)
+                model.checker, min_distance - model.padding, model.ik_context), self._q)
         fingers = model.full_q(np.zeros(7))[model.finger_indices]
         self.prog.AddBoundingBoxConstraint(fingers, fingers, self._q[model.finger_indices])
         # The pose costs pull the answer to the middle of the tolerances; the joint cost (much

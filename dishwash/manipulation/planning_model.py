@@ -43,7 +43,12 @@ from pydrake.geometry import (
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import ModelInstanceIndex, RigidBody
-from pydrake.planning import RobotDiagram, RobotDiagramBuilder, SceneGraphCollisionChecker
+from pydrake.planning import (
+    CollisionCheckerContext,
+    RobotDiagram,
+    RobotDiagramBuilder,
+    SceneGraphCollisionChecker,
+)
 
 from dishwash.manipulation.messages import MeshBody
 from dishwash.world.fr3 import FINGER_JOINTS, FR3_JOINTS, HAND_MAX_OPENING, add_fr3_and_hand
@@ -111,6 +116,7 @@ class PlanningModel:
         self.upper = np.array([j.position_upper_limits()[0] for j in arm])
         for a in (self.lower, self.upper, self.arm_indices, self.finger_indices):
             a.setflags(write=False)
+        self._ik_context = None
         self._q_fixed = np.zeros(plant.num_positions())
         self._q_fixed[self.finger_indices] = self.opening / 2
         self.reach_origin, self.reach = self._reach_bound(arm)
@@ -123,6 +129,14 @@ class PlanningModel:
         points.append(self.tcp.CalcPoseInWorld(context).translation())
         reach = float(np.sum(np.linalg.norm(np.diff(points, axis=0), axis=1)))
         return points[0], reach
+
+    @property
+    def ik_context(self) -> CollisionCheckerContext:
+        """A standalone checker context for IK's distance constraints, made once (about 8 ms
+        each; an IK problem is built for every pose solved)."""
+        if self._ik_context is None:
+            self._ik_context = self.checker.MakeStandaloneModelContext()
+        return self._ik_context
 
     def full_q(self, q7) -> np.ndarray:
         """The plant's full q (arm joints, fingers at opening / 2)."""
@@ -196,8 +210,7 @@ class PlanningModel:
         self._set_arm_padding(kitchen)
         self._set_finger_padding(kitchen)
         if held:
-            world = [self.body(n) for n in self.body_names.get("world", ())
-                     if n not in self.held_only]
+            world = self._kitchen_bodies()
             for name in self.body_names.get("hand", ()):
                 for body in world:
                     self.checker.SetPaddingBetween(self.body(name), body,
@@ -207,12 +220,16 @@ class PlanningModel:
         finally:
             self.checker.SetPaddingMatrix(saved)
 
+    def _kitchen_bodies(self) -> list[RigidBody]:
+        """The world MeshBodies' plant bodies, but those `held_only`."""
+        return [self.body(n) for n in self.body_names.get("world", ())
+                if n not in self.held_only]
+
     def _set_arm_padding(self, margin: float = 0.0) -> None:
         """The arm links' own padding to the environment's bodies (but those `held_only`)."""
         if self.arm_padding == self.padding:
             return
-        world = [self.body(n) for n in self.body_names.get("world", ())
-                 if n not in self.held_only]
+        world = self._kitchen_bodies()
         for link in _ARM_LINKS:
             body = self.plant.GetBodyByName(link, self.fr3)
             for other in world:
