@@ -8,6 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import trimesh
+from distances import distances_to
 from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import DiagramBuilder
@@ -997,13 +998,7 @@ def test_the_carry_with_the_fewest_branch_changes_is_taken(box_scene, monkeypatc
 
 def _distance_to(model, q, name: str) -> float:
     """The signed distance (m) from the robot at q to the MeshBody `name`."""
-    context = model.checker.UpdatePositions(model.full_q(q))
-    query = model.plant.get_geometry_query_input_port().Eval(context)
-    inspector = query.inspector()
-    body = model.body(name)
-    return min(p.distance for p in query.ComputeSignedDistancePairwiseClosestPoints(1.0)
-               if body in (model.plant.GetBodyFromFrameId(inspector.GetFrameId(p.id_A)),
-                           model.plant.GetBodyFromFrameId(inspector.GetFrameId(p.id_B))))
+    return min(distances_to(model, q, name).values())
 
 
 @pytest.mark.parametrize("depth, backs_out", [(0.001, True), (0.01, False)])

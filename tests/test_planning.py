@@ -12,6 +12,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import trimesh
+from distances import distances_to
 from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.planning import RobotCollisionType
@@ -219,22 +220,6 @@ def test_fingers_may_rest_on_a_counter_with_their_own_padding(parts_dir, free_mo
     assert not resting.config_free(q)
 
 
-
-def _distance_to(model, q, name: str) -> dict:
-    """{robot body: signed distance (m, unpadded)} to the world body `name`, within 10 cm."""
-    context = model.checker.UpdatePositions(model.full_q(q))
-    query = model.plant.get_geometry_query_input_port().Eval(context)
-    inspector = model.scene_graph.model_inspector()
-    out = {}
-    for p in query.ComputeSignedDistancePairwiseClosestPoints(0.1):
-        a, b = (model.plant.GetBodyFromFrameId(inspector.GetFrameId(g)).name()
-                for g in (p.id_A, p.id_B))
-        if name in (a, b):
-            other = b if a == name else a
-            out[other] = min(out.get(other, 1.0), p.distance)
-    return out
-
-
 def test_the_arm_keeps_its_own_padding_and_the_ik_keeps_it_too(parts_dir):
     """A shelf 8 mm above fr3_link5 at Q_KNOWN (the hand far below it): free at the model's
     3 mm padding, not with the arm's links padded by 13 mm, also inside a margin block and
@@ -245,7 +230,7 @@ def test_the_arm_keeps_its_own_padding_and_the_ik_keeps_it_too(parts_dir):
     plain = build_planning_model(X_WBase=BASE, bodies=[shelf], padding=0.003)
     padded = build_planning_model(X_WBase=BASE, bodies=[shelf], padding=0.003,
                                   arm_padding=0.013)
-    assert _distance_to(plain, Q_KNOWN, "shelf")["fr3_link5"] == pytest.approx(0.008, abs=5e-4)
+    assert distances_to(plain, Q_KNOWN, "shelf")["fr3_link5"] == pytest.approx(0.008, abs=5e-4)
     assert plain.config_free(Q_KNOWN) and plain.arm_padding == plain.padding
     assert not padded.config_free(Q_KNOWN)
     with padded.margin(0.0):
@@ -256,22 +241,22 @@ def test_the_arm_keeps_its_own_padding_and_the_ik_keeps_it_too(parts_dir):
     assert near.success and np.max(np.abs(near.q - Q_KNOWN)) < 0.05  # where it was
     result = solve_ik(padded, X, Q_KNOWN, min_distance=0.0, rng=np.random.default_rng(0))
     assert result.success and padded.config_free(result.q)
-    assert min(_distance_to(padded, result.q, "shelf").values(), default=0.1) >= 0.013
+    assert min(distances_to(padded, result.q, "shelf").values(), default=0.1) >= 0.013
     dp, angle = pose_error(padded.X_WG(result.q), X)
     assert dp < 0.004 and angle < 0.04
     # the hand is not an arm link: 8 mm above a counter it is free with the arm padded
-    tcp = plain.X_WG(Q_KNOWN).translation()
+    tcp = X.translation()
 
     def counter(top: float) -> MeshBody:
         return MeshBody("counter", (box_part(parts_dir, f"counter_{top:.4f}",
                                              tcp - [0.1, 0.1, 0.1], tcp + [0.1, 0.1, top]),))
 
     probe = build_planning_model(X_WBase=BASE, bodies=[counter(-0.05)])
-    gap = min(_distance_to(probe, Q_KNOWN, "counter").values())  # to the fingertips
+    gap = min(distances_to(probe, Q_KNOWN, "counter").values())  # to the fingertips
     for arm_padding in (None, 0.013):
         model = build_planning_model(X_WBase=BASE, bodies=[counter(-0.05 + gap - 0.008)],
                                      padding=0.003, arm_padding=arm_padding)
-        assert 0.003 < min(_distance_to(model, Q_KNOWN, "counter").values()) < 0.013
+        assert 0.003 < min(distances_to(model, Q_KNOWN, "counter").values()) < 0.013
         assert model.config_free(Q_KNOWN)
 
 
