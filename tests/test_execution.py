@@ -13,6 +13,18 @@ from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import DiagramBuilder
 
+from dishwash.manipulation.carried import (
+    JOIN_SPEED,
+    JOIN_TURN,
+    MAX_JUMP,
+    IkPlan,
+    PlanningModels,
+    calmest_join,
+    carried_free,
+    changes_branch,
+    join_jumps,
+    sweep,
+)
 from dishwash.manipulation.execution import (
     SHORT,
     PlanRequest,
@@ -28,34 +40,24 @@ from dishwash.manipulation.execution import (
     push_turn,
     set_down_boxes,
 )
-from dishwash.manipulation.grasps import grasps_at
-from dishwash.manipulation.messages import MeshBody, TimedTrajectory
-from dishwash.manipulation.motion import (
+from dishwash.manipulation.follow import (
     AIR_TILT,
-    JOIN_SPEED,
-    JOIN_TURN,
-    MAX_JUMP,
-    IkPlan,
-    _carried_free,
-    _dense,
-    _fill_in,
-    _follow_ik,
-    _join_jumps,
-    _jumps,
-    _Models,
     _raised_joins,
-    _reachable,
     _swing,
-    calmest_join,
+    dense_poses,
+    fill_in,
+    follow_ik,
     in_water_turn,
-    plan_ik,
-    plan_path,
-    sweep,
     upright_turn,
 )
+from dishwash.manipulation.grasps import grasps_at
+from dishwash.manipulation.ik_solver import plan_ik
+from dishwash.manipulation.messages import MeshBody, TimedTrajectory
+from dishwash.manipulation.path_planner import plan_path
 from dishwash.manipulation.perception import SceneObservation
 from dishwash.manipulation.planning import solve_ik
 from dishwash.manipulation.proposals import OVER, KeyPose, propose
+from dishwash.manipulation.reach import _reachable
 from dishwash.world.fr3 import Q_READY
 
 
@@ -361,7 +363,7 @@ def _box_body(folder, name: str, size, centre) -> MeshBody:
 
 def test_ik_reaches_a_grasp_and_reports_an_unreachable_one(box_scene):
     root, cube, X_WO = box_scene
-    models = _Models(RigidTransform())
+    models = PlanningModels(RigidTransform())
     grasps = tuple(_cube_grasps(cube, X_WO)[:4])
     assert grasps
     bodies = (MeshBody("table", (str(root / "table.obj"),)),
@@ -393,7 +395,7 @@ def test_in_the_water_a_bowl_keeps_its_turn_and_the_stream_goes_round_its_wall()
     means nothing). Turned freely, the IK turns the bowl back under the hand and the stream
     covers only about 350 degrees of its wall here; in the water the bowl keeps its turn (within
     WET_TURN) and the stream goes round all of it, as in the demonstration."""
-    models = _Models(RigidTransform())
+    models = PlanningModels(RigidTransform())
     model = models.get((), (), 0.0)
     X_OG = RigidTransform(RotationMatrix.MakeZRotation(np.pi).multiply(
         RotationMatrix.MakeXRotation(np.pi)), [-0.08, 0.0, 0.07])  # the tcp down the rim
@@ -406,7 +408,7 @@ def test_in_the_water_a_bowl_keeps_its_turn_and_the_stream_goes_round_its_wall()
         p_W = R.multiply(p_O)
         keys.append(KeyPose(float(k), RigidTransform(R, [*(stream - p_W[:2]), 0.4 - p_W[2]]),
                             ("water",)))
-    poses, _, wet, times, _ = _dense(keys, X_OG)
+    poses, _, wet, times, _ = dense_poses(keys, X_OG)
     assert all(wet) and times[0] == 0.0 and times[-1] == 29.0
     assert np.all(np.diff(times) >= 0)
     X_GO = X_OG.inverse()
@@ -423,7 +425,7 @@ def test_in_the_water_a_bowl_keeps_its_turn_and_the_stream_goes_round_its_wall()
             azimuth.append(np.arctan2(s_O[1], s_O[0]))
         return float(np.degrees(np.ptp(np.unwrap(azimuth))))
 
-    q, why, reached = _follow_ik(models, model, poses, q0, rng, free_axis=free_axis, wet=wet,
+    q, why, reached = follow_ik(models, model, poses, q0, rng, free_axis=free_axis, wet=wet,
                                  X_OG=X_OG)
     assert why == "" and len(reached) == len(poses)
     assert swept(q) > 380.0  # 396 demonstrated
@@ -446,7 +448,7 @@ def test_a_carried_step_whose_segment_collides_is_split(tmp_path):
     the block sits on it, just outside the tcp poses' chord): the step is split at the tcp
     pose halfway, and the path is clear. A clear step is left as it is, and so is one whose
     way is left to RRT-Connect (`joined`)."""
-    models = _Models(RigidTransform())
+    models = PlanningModels(RigidTransform())
     free = models.get((), (), 0.0)
     a, b = Q_READY + np.eye(7)[0] * 0.3, Q_READY - np.eye(7)[0] * 0.3
     p = free.X_WG(Q_READY).translation()
@@ -458,7 +460,7 @@ def test_a_carried_step_whose_segment_collides_is_split(tmp_path):
     poses = [free.X_WG(a), free.X_WG(b)]
     assert model.config_free(a) and model.config_free(b)
     assert not model.path_free(np.array([a, b]))
-    q, air, wet, times, joined = _fill_in(models, model, poses, [True, True], [False, False],
+    q, air, wet, times, joined = fill_in(models, model, poses, [True, True], [False, False],
                                           [1.0, 2.0], np.array([a, b]),
                                           np.random.default_rng(0))
     assert not any(joined) and len(joined) == len(q)
@@ -467,11 +469,11 @@ def test_a_carried_step_whose_segment_collides_is_split(tmp_path):
     np.testing.assert_array_equal(q[0], a)
     np.testing.assert_array_equal(q[-1], b)
     assert model.path_free(q)
-    same, *_ = _fill_in(models, free, poses, [True, True], [False, False], [1.0, 2.0],
+    same, *_ = fill_in(models, free, poses, [True, True], [False, False], [1.0, 2.0],
                         np.array([a, b]), np.random.default_rng(0))
     np.testing.assert_array_equal(same, [a, b])
     # a step whose way is left to RRT-Connect (`freed`) is not split
-    left, *_, joined = _fill_in(models, model, poses, [True, True], [False, False], [1.0, 2.0],
+    left, *_, joined = fill_in(models, model, poses, [True, True], [False, False], [1.0, 2.0],
                                 np.array([a, b]), np.random.default_rng(0),
                                 joined=[False, True])
     np.testing.assert_array_equal(left, [a, b])
@@ -481,7 +483,7 @@ def test_a_carried_step_whose_segment_collides_is_split(tmp_path):
 def _robot_and_box(tmp_path, name: str, lo, hi) -> tuple:
     """Planning models (fingers 2 cm apart): the memo, the robot alone, and the robot with
     one box (corners lo, hi) in the kitchen."""
-    models = _Models(RigidTransform())
+    models = PlanningModels(RigidTransform())
     lo, hi = np.asarray(lo), np.asarray(hi)
     trimesh.creation.box(hi - lo, trimesh.transformations.translation_matrix(
         (lo + hi) / 2)).export(tmp_path / f"{name}.obj")
@@ -502,11 +504,11 @@ def test_in_the_air_the_hand_tilts_clear_of_an_overhang(tmp_path):
                   min_distance=0.0).q
     exact = solve_ik(free, poses[0], q0, rng=rng, min_distance=0.0).q
     assert model.clearance(exact) < -0.005  # the hand itself meets it: no elbow clears it
-    q, why, _ = _follow_ik(models, model, poses, q0, rng, air=[False] * 3)
+    q, why, _ = follow_ik(models, model, poses, q0, rng, air=[False] * 3)
     assert q is None and "in collision" in why
     assert not _reachable(models, model, poses[1], (q0,), rng).success  # as a reach checks
     assert _reachable(models, model, poses[1], (q0,), rng, air=True).success
-    q, why, reached = _follow_ik(models, model, poses, q0, rng, air=[True] * 3)
+    q, why, reached = follow_ik(models, model, poses, q0, rng, air=[True] * 3)
     assert why == "" and len(q) == 3
     assert all(model.config_free(qi) for qi in q)
     assert np.max(np.abs(np.diff(q, axis=0))) <= MAX_JUMP
@@ -525,7 +527,7 @@ def test_a_reach_whose_carry_takes_the_held_object_through_the_kitchen_is_refuse
     root, cube, X_WO = box_scene
     block = _box_body(tmp_path, "block", [0.04, 0.04, 0.02],
                       X_WO.translation() + [0.0, 0.125, 0.15])
-    models = _Models(RigidTransform())
+    models = PlanningModels(RigidTransform())
     grasps = tuple(_cube_grasps(cube, X_WO)[:2])
     poses = _lift_and_carry(X_WO)
     cube_body = MeshBody("cube", (str(root / "cube.obj"),), X_WO)
@@ -544,11 +546,11 @@ def test_a_reach_whose_carry_takes_the_held_object_through_the_kitchen_is_refuse
 
 
 def test_the_held_object_is_not_checked_over_a_jump_rrt_will_join(box_scene, tmp_path):
-    """A swing of the first joint by 1.2 rad (a jump: `_join_jumps` plans it again by
+    """A swing of the first joint by 1.2 rad (a jump: `join_jumps` plans it again by
     RRT-Connect with the object in the hand) whose straight segment takes the held cube
     through a block: the follow's check skips it, the path planner's does not."""
     root, cube, X_WO = box_scene
-    models = _Models(RigidTransform())
+    models = PlanningModels(RigidTransform())
     free = models.get((), (), 0.0)
     a, b = Q_READY + np.eye(7)[0] * 0.6, Q_READY - np.eye(7)[0] * 0.6
     block = trimesh.creation.box([0.04] * 3)  # where the cube is, halfway
@@ -561,8 +563,8 @@ def test_the_held_object_is_not_checked_over_a_jump_rrt_will_join(box_scene, tmp
     plan = IkPlan(2, np.array([a, b]), grasp, air=(True, True))
     model = models.get(request.bodies, (), grasp.width)
     assert model.config_free(a) and model.config_free(b) and not model.config_free(Q_READY)
-    assert not _carried_free(request, plan, models)
-    assert _carried_free(request, plan, models, over_jumps=False)
+    assert not carried_free(request, plan, models)
+    assert carried_free(request, plan, models, over_jumps=False)
 
 
 def test_a_grasp_is_taken_only_if_the_whole_carry_is_free(box_scene, tmp_path):
@@ -570,7 +572,7 @@ def test_a_grasp_is_taken_only_if_the_whole_carry_is_free(box_scene, tmp_path):
     between them is not, so no grasp is taken; without the wall one is."""
     root, cube, X_WO = box_scene
     wall = _box_body(tmp_path, "wall", [0.4, 0.02, 0.5], [0.45, 0.12, 0.5])
-    models = _Models(RigidTransform())
+    models = PlanningModels(RigidTransform())
     grasps = tuple(_cube_grasps(cube, X_WO)[:4])
     poses = _lift_and_carry(X_WO)
     table = MeshBody("table", (str(root / "table.obj"),))
@@ -607,7 +609,7 @@ def test_the_carried_path_says_where_the_held_object_rests_on_its_support(box_sc
     from dishwash.world.fr3 import joint_limits, make_control_plant
 
     root, cube, X_WO = box_scene
-    models = _Models(RigidTransform())
+    models = PlanningModels(RigidTransform())
     table = MeshBody("table", (str(root / "table.obj"),))
     up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
     pressed = RigidTransform(X_WO.rotation(), X_WO.translation() - [0.0, 0.0, 0.005])
@@ -658,7 +660,7 @@ def test_where_no_carry_is_clear_another_way_from_the_water_to_the_support_is_ta
     root, cube, X_WO = box_scene
     block = _box_body(tmp_path, "block", [0.04, 0.04, 0.02],
                       X_WO.translation() + [0.0, 0.125, 0.15])
-    models = _Models(RigidTransform())
+    models = PlanningModels(RigidTransform())
     grasps = tuple(_cube_grasps(cube, X_WO)[:2])
     R, p = X_WO.rotation(), X_WO.translation()
     poses = (KeyPose(0.0, X_WO, ("environment",)),
@@ -688,7 +690,7 @@ def test_where_no_carry_is_clear_another_way_from_the_water_to_the_support_is_ta
         carried = plan_ik(follow, propose(list(poses[1:]), "none", tilt=False), models,
                           np.random.default_rng(1))
         assert carried.failure is None and carried.tried == 1 and carried.joined == ()
-        assert _carried_free(follow, carried, models)  # every step, the joins' too
+        assert carried_free(follow, carried, models)  # every step, the joins' too
         if lifts:  # through the lifted poses, the cube OVER[0] above the way out
             tcp = np.array([models.get((), (), 0.0).X_WG(q).translation() for q in carried.q])
             for y in (0.03, 0.25):
@@ -708,10 +710,10 @@ def test_a_follow_whose_own_solve_fails_takes_the_configurations_the_reach_check
     """The reach found the carry whole; the follow's IK, from other random starts, fails
     (cup seed 9, stop 23): the follow takes the reach's configurations from where the arm
     is, and checks them as its own. A proposal the reach did not check has none to take."""
-    import dishwash.manipulation.motion as motion
+    import dishwash.manipulation.follow as follow_mod
 
     root, cube, X_WO = box_scene
-    models = _Models(RigidTransform())
+    models = PlanningModels(RigidTransform())
     grasps = tuple(_cube_grasps(cube, X_WO)[:4])
     poses = _lift_and_carry(X_WO)
     table = MeshBody("table", (str(root / "table.obj"),))
@@ -722,7 +724,7 @@ def test_a_follow_whose_own_solve_fails_takes_the_configurations_the_reach_check
     plan = plan_ik(request, proposals, models, np.random.default_rng(0))
     assert plan.failure is None
     checked, q_carry = plan.carry
-    monkeypatch.setattr(motion, "_follow_ik",
+    monkeypatch.setattr(follow_mod, "follow_ik",
                         lambda *args, **kw: (None, "unreachable at key pose 3", []))
     q_start = plan.q[-1] + 0.004  # the arm a little off where the reach put it
     follow = PlanRequest(step=2, kind="follow", q_start=q_start, bodies=(table,),
@@ -748,14 +750,14 @@ def _cube_push(box_scene) -> tuple:
     request = PlanRequest(step=1, kind="reach", q_start=Q_READY, touching=("cube",),
                           bodies=(table, MeshBody("cube", (str(root / "cube.obj"),), X_WO)),
                           poses=poses, grasps=grasps, label="push")
-    return (X_WO, _Models(RigidTransform()), grasps, request,
+    return (X_WO, PlanningModels(RigidTransform()), grasps, request,
             propose(list(poses), "none", tilt=False)[:1])
 
 
 def test_a_push_whose_path_changes_the_arms_branch_is_refused(box_scene, monkeypatch):
     """A push is not joined by RRT-Connect (the finger would leave the lever): a contact
     whose push changes the arm's branch is refused, one whose push does not is taken."""
-    import dishwash.manipulation.motion as motion
+    import dishwash.manipulation.reach as reach_mod
 
     X_WO, models, grasps, request, proposals = _cube_push(box_scene)
 
@@ -764,7 +766,7 @@ def test_a_push_whose_path_changes_the_arms_branch_is_refused(box_scene, monkeyp
         q[len(q) // 2:, 0] += 0.0 if jump is None else jump
         return q, "", list(poses)
 
-    monkeypatch.setattr(motion, "_follow_ik", follow_ik)
+    monkeypatch.setattr(reach_mod, "follow_ik", follow_ik)
     jump = 2 * MAX_JUMP
     refused = plan_ik(request, proposals, models, np.random.default_rng(0))
     assert refused.failure is not None and "the push changes the arm's branch" in refused.failure
@@ -779,7 +781,7 @@ def test_a_push_refused_from_the_contacts_first_configuration_is_tried_from_othe
     there (its arm's branch left the push no way: fork and cup seed 3, stop 39) is planned
     again from other configurations at the same contact (`_other_configuration`), and taken from
     one whose push is clear. Without those restarts it is refused."""
-    import dishwash.manipulation.motion as motion
+    import dishwash.manipulation.reach as reach_mod
 
     X_WO, models, grasps, request, proposals = _cube_push(box_scene)
     blocked = []  # the contact configurations the first pass found: no push from them
@@ -792,7 +794,7 @@ def test_a_push_refused_from_the_contacts_first_configuration_is_tried_from_othe
             q[len(q) // 2:, 0] += 2 * MAX_JUMP
         return q, "", list(poses)
 
-    monkeypatch.setattr(motion, "_follow_ik", follow_ik)
+    monkeypatch.setattr(reach_mod, "follow_ik", follow_ik)
     plan = plan_ik(request, proposals, models, np.random.default_rng(0))
     assert plan.failure is None and plan.tried > len(grasps)
     assert all(np.max(np.abs(plan.q[-1] - b)) >= MAX_JUMP for b in blocked)
@@ -801,7 +803,7 @@ def test_a_push_refused_from_the_contacts_first_configuration_is_tried_from_othe
     assert np.linalg.norm(kinematic.X_WG(plan.q[-1]).translation()
                           - contact.translation()) < 0.005
     blocked.clear()
-    monkeypatch.setattr(motion, "PUSH_RESTARTS", 0)
+    monkeypatch.setattr(reach_mod, "PUSH_RESTARTS", 0)
     refused = plan_ik(request, proposals, models, np.random.default_rng(0))
     assert refused.failure is not None and refused.tried == len(grasps)
     assert "the push changes the arm's branch" in refused.failure
@@ -816,7 +818,7 @@ def test_a_push_whose_step_between_clear_configurations_collides_is_refused(box_
     swings the arm 0.45 rad about its base; a block where the hand passes halfway (and where
     every configuration reaching the tcp's halfway pose puts the hand) is met by no
     configuration, and the push is refused; without it, it is taken."""
-    import dishwash.manipulation.motion as motion
+    import dishwash.manipulation.reach as reach_mod
 
     X_WO, models, grasps, request, proposals = _cube_push(box_scene)
     swings = []
@@ -827,7 +829,7 @@ def test_a_push_whose_step_between_clear_configurations_collides_is_refused(box_
         swings.append(q[len(q) // 2 - 1:len(q) // 2 + 1])
         return q, "", [model.X_WG(c) for c in q]
 
-    monkeypatch.setattr(motion, "_follow_ik", follow_ik)
+    monkeypatch.setattr(reach_mod, "follow_ik", follow_ik)
     taken = plan_ik(request, proposals, models, np.random.default_rng(0))
     assert taken.failure is None and taken.carry
     kinematic = models.get((), (), 0.0)
@@ -852,7 +854,7 @@ def test_a_carry_that_takes_the_held_object_through_the_kitchen_is_refused(box_s
     root, cube, X_WO = box_scene
     block = _box_body(tmp_path, "block", [0.04, 0.04, 0.02],
                       X_WO.translation() + [0.0, 0.125, 0.15])
-    models = _Models(RigidTransform())
+    models = PlanningModels(RigidTransform())
     grasp = _cube_grasps(cube, X_WO)[0]
     poses = _lift_and_carry(X_WO)[1:]
     up = poses[0].X_WO
@@ -881,7 +883,7 @@ def test_once_rinsed_a_carry_back_under_the_stream_is_refused(box_scene, tmp_pat
     (only a held object keeps clear of the water). Carried back under the stream after
     that (a rinsed bowl would fill again), it is refused for that, after every proposal."""
     root, cube, X_WO = box_scene
-    models = _Models(RigidTransform())
+    models = PlanningModels(RigidTransform())
     grasp = _cube_grasps(cube, X_WO)[0]
     up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
     side = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.2, 0.15])
@@ -912,7 +914,7 @@ def test_once_rinsed_a_carry_back_under_the_stream_is_refused(box_scene, tmp_pat
             assert path.failure is None
             # paced by the key poses' times, from the first to the last; this carry's
             # branch change is joined, which makes the times after it later by what the
-            # join adds (`_join_times`, tested below)
+            # join adds (`join_times`, tested below)
             assert path.pace is not None and len(path.pace) == len(path.waypoints)
             assert path.pace[0] == 0.0 and path.pace[-1] > 2.0
             assert np.all(np.diff(path.pace) >= 0)
@@ -930,7 +932,7 @@ def _held_up(box_scene) -> tuple:
     up = RigidTransform(X_WO.rotation(), X_WO.translation() + [0.0, 0.0, 0.15])
     poses = (KeyPose(0.0, up), KeyPose(1.0, up))
     held = MeshBody("cube", (str(root / "cube.obj"),), grasp.X_OG.inverse(), "hand")
-    return (_Models(RigidTransform()), grasp, poses, propose(list(poses), "z", tilt=False),
+    return (PlanningModels(RigidTransform()), grasp, poses, propose(list(poses), "z", tilt=False),
             held)
 
 
@@ -941,14 +943,15 @@ def test_a_branch_change_rrt_cannot_join_gives_way_to_the_next_proposal(box_scen
     one, so a join that fails on the first proposal (bowl seed 1, stop 14: the whole step
     failed) gives way to the second; the plan then has no jump left for the path planner.
     When no join is found the follow fails."""
-    import dishwash.manipulation.motion as motion
+    import dishwash.manipulation.carried as carried_mod
+    import dishwash.manipulation.follow as follow_mod
 
     models, grasp, poses, proposals, held = _held_up(box_scene)
     assert len(proposals) >= 2
     a, b = Q_READY + np.eye(7)[0] * 0.6, Q_READY - np.eye(7)[0] * 0.6
-    monkeypatch.setattr(motion, "_follow_ik", lambda models, model, *args, **kw: (
+    monkeypatch.setattr(follow_mod, "follow_ik", lambda models, model, *args, **kw: (
         np.array([a, b]), "", [model.X_WG(a), model.X_WG(b)]))
-    real, calls = motion.rrt_connect, []
+    real, calls = carried_mod.rrt_connect, []
 
     def first_fails(model, q_a, q_b, **kw):
         calls.append(1)
@@ -956,8 +959,8 @@ def test_a_branch_change_rrt_cannot_join_gives_way_to_the_next_proposal(box_scen
 
     follow = PlanRequest(step=2, kind="follow", q_start=a, bodies=(held,), poses=poses,
                          grasps=(grasp,), label="carry")
-    monkeypatch.setattr(motion, "rrt_connect", first_fails)
-    with caplog.at_level("INFO", logger="dishwash.manipulation.motion"):
+    monkeypatch.setattr(carried_mod, "rrt_connect", first_fails)
+    with caplog.at_level("INFO", logger="dishwash.manipulation.carried"):
         plan = plan_ik(follow, proposals, models, np.random.default_rng(0))
     assert plan.failure is None and plan.tried == len(proposals) and len(calls) == 2
     added = len(plan.q) - 2  # the join is logged: where, and what it added
@@ -965,7 +968,7 @@ def test_a_branch_change_rrt_cannot_join_gives_way_to_the_next_proposal(box_scen
     assert np.abs(np.diff(plan.q, axis=0)).max() <= MAX_JUMP
     np.testing.assert_array_equal(plan.q[[0, -1]], [a, b])
     assert plan_path(follow, plan, models, np.random.default_rng(0)).failure is None
-    monkeypatch.setattr(motion, "rrt_connect", lambda *args, **kw: None)
+    monkeypatch.setattr(carried_mod, "rrt_connect", lambda *args, **kw: None)
     plan = plan_ik(follow, proposals, models, np.random.default_rng(0))
     assert "no path joins" in plan.failure and plan.tried == len(proposals)
 
@@ -974,7 +977,8 @@ def test_the_carry_with_the_fewest_branch_changes_is_taken(box_scene, monkeypatc
     """The first proposal's carry swings the first joint by 1.2 rad (a branch change, which
     RRT-Connect would join off the demonstrated path), the third's by 0.2 rad: the third
     is taken, as it is, without a join; the solving stops there."""
-    import dishwash.manipulation.motion as motion
+    import dishwash.manipulation.carried as carried_mod
+    import dishwash.manipulation.follow as follow_mod
 
     models, grasp, poses, proposals, held = _held_up(box_scene)
     assert len(proposals) >= 4
@@ -987,8 +991,8 @@ def test_the_carry_with_the_fewest_branch_changes_is_taken(box_scene, monkeypatc
         solved.append(b)
         return np.array([a, b]), "", [model.X_WG(a), model.X_WG(b)]
 
-    monkeypatch.setattr(motion, "_follow_ik", follow_ik)
-    monkeypatch.setattr(motion, "rrt_connect", lambda *args, **kw: pytest.fail("joined"))
+    monkeypatch.setattr(follow_mod, "follow_ik", follow_ik)
+    monkeypatch.setattr(carried_mod, "rrt_connect", lambda *args, **kw: pytest.fail("joined"))
     follow = PlanRequest(step=2, kind="follow", q_start=a, bodies=(held,), poses=poses,
                          grasps=(grasp,), label="carry")
     plan = plan_ik(follow, proposals, models, np.random.default_rng(0))
@@ -1006,7 +1010,7 @@ def test_a_retreat_backs_out_of_a_shallow_contact_it_starts_in(tmp_path, depth, 
     """The hand lets go with a fingertip 1 mm inside a slab's reconstruction (bowl seed 10:
     0.6 mm into the rack's, and no path left from there): the retreat backs out along its
     approach, and the rest of the path is checked as usual. 1 cm inside, it does not."""
-    models = _Models(RigidTransform())
+    models = PlanningModels(RigidTransform())
     free = models.get((), (), 0.06)
     X = free.X_WG(Q_READY)
     assert X.rotation().col(2)[2] < -0.5  # the approach points down: the retreat goes up
@@ -1034,11 +1038,11 @@ def test_a_retreat_backs_out_at_retreat_speed_then_goes_home_as_fast_as_it_may()
     left the planned line sideways and dragged the cup it had let go over (cup seed 5, stop
     22): the back-out is paced at RETREAT_SPEED (the pace row), the way home after it is
     not."""
-    from dishwash.manipulation.motion import RETREAT_SPEED
+    from dishwash.manipulation.path_planner import RETREAT_SPEED
     from dishwash.manipulation.retiming import retime_joint_path, tracking_acceleration_limits
     from dishwash.world.fr3 import ACCELERATION_LIMIT, joint_limits, make_control_plant
 
-    models = _Models(RigidTransform())
+    models = PlanningModels(RigidTransform())
     request = PlanRequest(step=3, kind="move", q_start=Q_READY, opening=0.05, retreat=0.08,
                           q_goal=Q_READY + [0.3, 0.2, 0.0, 0.2, 0.0, 0.0, 0.3],
                           label="retreat")
@@ -1297,10 +1301,10 @@ def test_a_branch_change_moves_back_to_where_the_arm_is_clearest(tmp_path):
     elbow = Q_READY + np.array([-1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0])
     last = solve_ik(free, poses[5], elbow, rng=rng, min_distance=0.0, starts=1).q
     q += [solve_ik(free, poses[4], last, rng=rng, min_distance=0.0, starts=1).q, last]
-    assert [i for i in range(1, 6) if _jumps(q[i - 1], q[i])] == [4]
+    assert [i for i in range(1, 6) if changes_branch(q[i - 1], q[i])] == [4]
     raised, reached = _raised_joins(models, model, poses, q, list(poses), [True] * 6,
                                     np.random.default_rng(0))
-    assert [i for i in range(1, 6) if _jumps(raised[i - 1], raised[i])] == [1]
+    assert [i for i in range(1, 6) if changes_branch(raised[i - 1], raised[i])] == [1]
     assert model.clearance(raised[0]) > model.clearance(q[3]) + 0.005
     np.testing.assert_array_equal(raised[0], q[0])
     np.testing.assert_array_equal(raised[-1], q[-1])
@@ -1309,7 +1313,7 @@ def test_a_branch_change_moves_back_to_where_the_arm_is_clearest(tmp_path):
         assert np.linalg.norm(model.X_WG(qi).translation() - X.translation()) < 0.005
     kept, _ = _raised_joins(models, model, poses, q, list(poses),
                             [True, True, False, True, True, True], np.random.default_rng(0))
-    assert [i for i in range(1, 6) if _jumps(kept[i - 1], kept[i])] == [4]
+    assert [i for i in range(1, 6) if changes_branch(kept[i - 1], kept[i])] == [4]
 
 
 def test_a_join_with_the_object_in_the_hand_is_paced(box_scene):
@@ -1319,7 +1323,7 @@ def test_a_join_with_the_object_in_the_hand_is_paced(box_scene):
     JOIN_TURN at most, and the demonstration's times after it come that much later. A
     demonstration slow enough is kept."""
     root, cube, X_WO = box_scene
-    models = _Models(RigidTransform())
+    models = PlanningModels(RigidTransform())
     free = models.get((), (), 0.0)
     a, b = Q_READY + np.eye(7)[0] * 0.6, Q_READY - np.eye(7)[0] * 0.6
     c = b + np.eye(7)[1] * 0.05
@@ -1328,7 +1332,7 @@ def test_a_join_with_the_object_in_the_hand_is_paced(box_scene):
     grasp = _cube_grasps(cube, X_WO)[0]
     for times, slow in (((0.0, 0.1, 0.2), False), ((0.0, 100.0, 100.1), True)):
         plan = IkPlan(2, np.array([a, b, c]), grasp, air=(True,) * 3, times=times)
-        joined = _join_jumps(request, plan, models, np.random.default_rng(0))
+        joined = join_jumps(request, plan, models, np.random.default_rng(0))
         q, t = np.asarray(joined.q), np.asarray(joined.times)
         assert len(t) == len(q) and np.all(np.diff(t) >= 0)
         k_b = len(q) - 2
@@ -1352,7 +1356,7 @@ def test_a_join_keeps_the_held_object_further_from_the_kitchen_where_it_can(tmp_
     the wall (free in the model with its padding raised so), where the way planned at the
     model's own padding passes within 1 cm; where no way keeps the margin (one of 0.5 m),
     the join is still found, at the model's own padding."""
-    import dishwash.manipulation.motion as motion
+    import dishwash.manipulation.carried as carried_mod
 
     models, _, _ = _robot_and_box(tmp_path, "wall", [0.2, -0.01, 0.0], [0.8, 0.01, 0.55])
     trimesh.creation.box([0.04, 0.04, 0.15], trimesh.transformations.translation_matrix(
@@ -1368,7 +1372,7 @@ def test_a_join_keeps_the_held_object_further_from_the_kitchen_where_it_can(tmp_
             return model.path_free(path, step=0.005)
 
     kept = calmest_join(model, a, b, np.random.default_rng(3), tries=2)
-    assert held_free(kept, motion.HELD_JOIN_MARGIN)
+    assert held_free(kept, carried_mod.HELD_JOIN_MARGIN)
     near = calmest_join(model, a, b, np.random.default_rng(3), tries=2, held_margin=0.0)
     assert model.path_free(near, step=0.005) and not held_free(near, 0.01)
     fallback = calmest_join(model, a, b, np.random.default_rng(3), tries=2, held_margin=0.5)
@@ -1384,13 +1388,13 @@ def test_a_join_takes_the_way_that_sweeps_the_hand_least(tmp_path):
     JOIN_TRIES, along which the hand strays least (`sweep`): no more than any of the ways
     the same random stream gives one by one, and collision-free. Where the straight edge is
     free it is taken at once."""
-    import dishwash.manipulation.motion as motion
+    import dishwash.manipulation.carried as carried_mod
 
     models, free, model = _robot_and_box(tmp_path, "wall", [0.2, -0.01, 0.0], [0.8, 0.01, 0.55])
     a, b = Q_READY + np.eye(7)[0] * -1.0, Q_READY + np.eye(7)[0]
     assert not model.edge_free(a, b)
     rng = np.random.default_rng(3)
-    ways = [motion.rrt_connect(model, a, b, rng=rng) for _ in range(motion.JOIN_TRIES)]
+    ways = [carried_mod.rrt_connect(model, a, b, rng=rng) for _ in range(carried_mod.JOIN_TRIES)]
     sweeps = [sweep(model, w) for w in ways]
     assert max(sweeps) > min(sweeps) + 0.01  # the ways differ
     calm = calmest_join(model, a, b, np.random.default_rng(3))

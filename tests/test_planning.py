@@ -18,7 +18,7 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.planning import RobotCollisionType
 
 from dishwash.manipulation.messages import MeshBody
-from dishwash.manipulation.motion import TRANSIT_MARGIN, transit
+from dishwash.manipulation.path_planner import TRANSIT_MARGIN, transit
 from dishwash.manipulation.planning import (
     Relaxed,
     pose_error,
@@ -499,9 +499,9 @@ def test_an_end_beside_the_kitchen_is_left_at_the_padding_only_near_it(wall_mode
 def test_a_transit_falls_back_to_the_planners_margin(wall_model, monkeypatch):
     """When no path keeps the transit's margin in its iterations (none here: it has none),
     the path keeps the planner's."""
-    import dishwash.manipulation.motion as motion
+    import dishwash.manipulation.path_planner as path_planner
 
-    monkeypatch.setattr(motion, "TRANSIT_ITERATIONS", 0)
+    monkeypatch.setattr(path_planner, "TRANSIT_ITERATIONS", 0)
     path = transit(wall_model, Q_RIGHT, Q_LEFT, np.random.default_rng(2))
     assert_fine_path(wall_model, path, Q_RIGHT, Q_LEFT)
     assert min(kitchen_gap(wall_model, q) for q in densify(path, 0.005)) < TRANSIT_MARGIN

@@ -8,7 +8,7 @@ makes such a path through joint waypoints. `ToppraRetimer` does both inside a Di
 A path may carry a pace: a time at each waypoint that it is followed nowhere faster than.
 A maintained contact's pace is the demonstration's time (a rinse's sweep, sped up where
 the rest of the carry is slow, left dirt: see `retime`); a retreat's backs the hand out at
-`motion.RETREAT_SPEED` (4 cm/s).
+`path_planner.RETREAT_SPEED` (4 cm/s).
 
 Toppra's profile is bang-bang: it rides the limits it is given. It is therefore given the limits
 scaled by `margin` (0.95), and the result is checked by dense sampling against the true limits

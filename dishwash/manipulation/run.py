@@ -30,7 +30,8 @@ from dishwash.config import Scenario
 from dishwash.learning.policy import PolicyError, load_policy
 from dishwash.manipulation.command import FrankaPdCommand, limit_violations
 from dishwash.manipulation.execution import PolicyExecutor, hinge_axis, holds_object, matrix
-from dishwash.manipulation.motion import IkSolver, RrtConnectPlanner
+from dishwash.manipulation.ik_solver import IkSolver
+from dishwash.manipulation.path_planner import RrtConnectPlanner
 from dishwash.manipulation.perception import ScenePerception, model_cloud
 from dishwash.manipulation.proposals import PoseProposer
 from dishwash.manipulation.retiming import ToppraRetimer, tracking_acceleration_limits
