@@ -25,21 +25,7 @@ from dishwash.manipulation.carried import (
     join_jumps,
     sweep,
 )
-from dishwash.manipulation.execution import (
-    SHORT,
-    PlanRequest,
-    PolicyExecutor,
-    Progress,
-    _symmetric_match,
-    about_one_axis,
-    carried,
-    half_turn,
-    hinge_turn,
-    object_trajectory,
-    push_direction,
-    push_turn,
-    set_down_boxes,
-)
+from dishwash.manipulation.execution import SHORT, PolicyExecutor, Progress
 from dishwash.manipulation.follow import (
     AIR_TILT,
     _raised_joins,
@@ -52,12 +38,23 @@ from dishwash.manipulation.follow import (
 )
 from dishwash.manipulation.grasps import grasps_at
 from dishwash.manipulation.ik_solver import plan_ik
-from dishwash.manipulation.messages import MeshBody, TimedTrajectory
+from dishwash.manipulation.messages import MeshBody, PlanRequest, TimedTrajectory
 from dishwash.manipulation.path_planner import plan_path
 from dishwash.manipulation.perception import SceneObservation
 from dishwash.manipulation.planning import solve_ik
 from dishwash.manipulation.proposals import OVER, KeyPose, propose
 from dishwash.manipulation.reach import _reachable
+from dishwash.manipulation.trajectory import (
+    _symmetric_match,
+    about_one_axis,
+    carried,
+    half_turn,
+    hinge_turn,
+    object_trajectory,
+    push_direction,
+    push_turn,
+    set_down_boxes,
+)
 from dishwash.world.fr3 import Q_READY
 
 
@@ -1238,7 +1235,7 @@ def test_the_support_is_the_top_of_the_parts_under_the_dish(tmp_path):
     """The counter's convex parts under a fork (their tops 3-5 mm proud of it, as the
     reconstruction leaves them) and a sink wall beside it 5 cm lower: the support is the
     counter's top. Parts elsewhere, or above the dish's base, do not count."""
-    from dishwash.manipulation.execution import support_top
+    from dishwash.manipulation.trajectory import support_top
 
     def part(name, lo, hi):
         path = tmp_path / f"{name}.obj"
@@ -1263,7 +1260,7 @@ def test_the_kitchen_is_decomposed_on_its_own_where_a_dish_is_set_down():
     """A box round the end of each maintained contact of a held dish that ends on the
     environment (the rack); none for the lever, which the hand pushes and lets go of in
     the air, nor for a carry that ends in the air."""
-    from dishwash.manipulation.execution import SET_DOWN_MARGIN, set_down_boxes
+    from dishwash.manipulation.trajectory import SET_DOWN_MARGIN, set_down_boxes
 
     def at(x, y, z):
         return RigidTransform([x, y, z]).GetAsMatrix4().tolist()

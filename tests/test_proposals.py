@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
-from dishwash.manipulation.execution import PlanRequest
+from dishwash.manipulation.messages import PlanRequest
 from dishwash.manipulation.proposals import (
     DROP_FAR,
     DROP_NEAR,

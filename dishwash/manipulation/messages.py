@@ -12,6 +12,10 @@ import numpy as np
 from pydrake.math import RigidTransform
 from pydrake.trajectories import Trajectory
 
+from dishwash.world.fr3 import HAND_MAX_OPENING
+
+GRASP_FORCE = 40.0  # N
+
 
 @dataclass(frozen=True)
 class MeshBody:
@@ -87,3 +91,35 @@ class StepMemo:
 def step_key(request) -> tuple:
     """What identifies an executor step's request."""
     return (request.step, request.kind, request.start_time, request.label)
+
+
+
+@dataclass(frozen=True)
+class PlanRequest:
+    """One step for the planners. `kind`: "reach" (tcp to the grasp: targets are the
+    object's key poses, the first where it is now, the rest the maintained contact's, which
+    the chosen grasp must also reach), "follow" (the object along its key poses in the
+    hand), "move" (the tcp `retreat` back along its approach, then to `q_goal` if given) or
+    "hold" (stay; the hand changes)."""
+
+    step: int = -1
+    kind: str = "hold"
+    start_time: float = 0.0
+    q_start: np.ndarray = field(default_factory=lambda: np.zeros(7))
+    bodies: tuple = ()  # MeshBody
+    touching: tuple = ()  # bodies the hand may touch
+    poses: tuple = ()  # KeyPose, object poses (reach, follow)
+    symmetry: str = "none"
+    grasps: tuple = ()  # Grasp candidates in the object frame
+    q_goal: np.ndarray | None = None
+    min_duration: float = 0.0
+    opening: float = HAND_MAX_OPENING
+    force: float = GRASP_FORCE
+    retreat: float = 0.0  # m back along the tcp's approach axis first ("move")
+    tilt: bool = True  # may the proposer tilt the object in the air (not a lever on its hinge)
+    stream_xy: tuple | None = None  # where the water falls, under the perceived outlet
+    # the running stream (a `held_only` MeshBody) where the held object is rinsed: once out
+    # of it, the object keeps clear of it (a dish carried under it again fills again)
+    stream: MeshBody | None = None
+    carry: tuple = ()  # for a follow: the carry the reach checked (`IkPlan.carry`)
+    label: str = ""

@@ -29,12 +29,13 @@ from pydrake.systems.primitives import VectorLogSink
 from dishwash.config import Scenario
 from dishwash.learning.policy import PolicyError, load_policy
 from dishwash.manipulation.command import FrankaPdCommand, limit_violations
-from dishwash.manipulation.execution import PolicyExecutor, hinge_axis, holds_object, matrix
+from dishwash.manipulation.execution import PolicyExecutor
 from dishwash.manipulation.ik_solver import IkSolver
 from dishwash.manipulation.path_planner import RrtConnectPlanner
 from dishwash.manipulation.perception import ScenePerception, model_cloud
 from dishwash.manipulation.proposals import PoseProposer
 from dishwash.manipulation.retiming import ToppraRetimer, tracking_acceleration_limits
+from dishwash.manipulation.trajectory import hinge_axis, holds_object, matrix
 from dishwash.recording.format import CameraInfo
 from dishwash.recording.noise import SensorNoise, calibrated, get_profile
 from dishwash.vision.segmentation import make_segmenter
