@@ -37,11 +37,11 @@ from dishwash.manipulation.follow import (
     upright_turn,
 )
 from dishwash.manipulation.grasps import grasps_at
+from dishwash.manipulation.ik import solve_ik
 from dishwash.manipulation.ik_solver import plan_ik
 from dishwash.manipulation.messages import MeshBody, PlanRequest, TimedTrajectory
 from dishwash.manipulation.path_planner import plan_path
 from dishwash.manipulation.perception import SceneObservation
-from dishwash.manipulation.planning import solve_ik
 from dishwash.manipulation.proposals import OVER, KeyPose, propose
 from dishwash.manipulation.reach import _reachable
 from dishwash.manipulation.trajectory import (

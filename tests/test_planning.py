@@ -17,18 +17,11 @@ from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.planning import RobotCollisionType
 
+from dishwash.manipulation.ik import pose_error, pose_error_about, solve_ik, solve_ik_path
 from dishwash.manipulation.messages import MeshBody
 from dishwash.manipulation.path_planner import TRANSIT_MARGIN, transit
-from dishwash.manipulation.planning import (
-    Relaxed,
-    pose_error,
-    pose_error_about,
-    rrt_connect,
-    shortcut,
-    solve_ik,
-    solve_ik_path,
-)
 from dishwash.manipulation.planning_model import PLANNING_MARGIN, build_planning_model, densify
+from dishwash.manipulation.rrt import Relaxed, rrt_connect, shortcut
 from dishwash.world.fr3 import Q_READY, joint_limits, make_control_plant
 
 BASE = RigidTransform()
@@ -276,9 +269,9 @@ def test_ik_goes_on_from_the_next_guess_when_a_solve_throws(free_model, monkeypa
                                                              caplog):
     """FCL's distance query may throw inside SNOPT (cup seed 6: GJK between two of the arm's
     capsules); that guess has no answer, the next is tried, and the pose is reached."""
-    import dishwash.manipulation.planning as planning
+    import dishwash.manipulation.ik as ik
 
-    real, calls = planning.Solve, []
+    real, calls = ik.Solve, []
 
     def first_throws(*args, **kw):
         calls.append(1)
@@ -287,9 +280,9 @@ def test_ik_goes_on_from_the_next_guess_when_a_solve_throws(free_model, monkeypa
                                "'Error with configuration\n  Original error message: ...")
         return real(*args, **kw)
 
-    monkeypatch.setattr(planning, "Solve", first_throws)
+    monkeypatch.setattr(ik, "Solve", first_throws)
     X = free_model.X_WG(Q_KNOWN)
-    with caplog.at_level("WARNING", logger="dishwash.manipulation.planning"):
+    with caplog.at_level("WARNING", logger="dishwash.manipulation.ik"):
         result = solve_ik(free_model, X, Q_READY, rng=np.random.default_rng(0))
     assert result.success and result.attempts >= 2
     assert "the solve from one guess threw (Exception while evaluating SNOPT" in caplog.text

@@ -16,8 +16,9 @@ from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.math import RigidTransform
 
 from dishwash.manipulation.grasps import SUPPORT_PRESS, Grasp
-from dishwash.manipulation.planning import pose_error, rrt_connect
+from dishwash.manipulation.ik import pose_error
 from dishwash.manipulation.planning_model import build_planning_model, densify
+from dishwash.manipulation.rrt import rrt_connect
 
 logger = logging.getLogger(__name__)
 

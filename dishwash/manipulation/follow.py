@@ -31,7 +31,7 @@ from dishwash.manipulation.carried import (
     without_held,
 )
 from dishwash.manipulation.grasps import Grasp
-from dishwash.manipulation.planning import solve_ik_path
+from dishwash.manipulation.ik import solve_ik_path
 
 logger = logging.getLogger(__name__)
 

@@ -23,9 +23,9 @@ from dishwash.manipulation.carried import (
     without_held,
 )
 from dishwash.manipulation.messages import StepMemo, step_key
-from dishwash.manipulation.planning import rrt_connect
 from dishwash.manipulation.planning_model import densify
 from dishwash.manipulation.retiming import JointPath
+from dishwash.manipulation.rrt import rrt_connect
 
 logger = logging.getLogger(__name__)
 

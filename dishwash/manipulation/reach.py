@@ -39,8 +39,9 @@ from dishwash.manipulation.follow import (
     solve_path,
     tilted_answer,
 )
+from dishwash.manipulation.ik import solve_ik_path
 from dishwash.manipulation.messages import MeshBody
-from dishwash.manipulation.planning import rrt_connect, solve_ik_path
+from dishwash.manipulation.rrt import rrt_connect
 
 logger = logging.getLogger(__name__)
 
