@@ -17,10 +17,9 @@ from dishwash.manipulation.command import (
     jerk_limited_step,
     limit_violations,
 )
-from dishwash.manipulation.messages import TimedTrajectory
+from dishwash.manipulation.messages import JointPath, TimedTrajectory
 from dishwash.manipulation.retiming import (
     TRACKING_ERROR,
-    JointPath,
     ToppraRetimer,
     path_through,
     retime,

@@ -7,11 +7,10 @@ from pydrake.multibody.optimization import CalcGridPointsOptions, Toppra
 from pydrake.trajectories import PathParameterizedTrajectory, PiecewisePolynomial
 
 from dishwash.manipulation import retiming
-from dishwash.manipulation.messages import TimedTrajectory
+from dishwash.manipulation.messages import JointPath, TimedTrajectory
 from dishwash.manipulation.retiming import (
     HOLD_DURATION,
     MARGIN,
-    JointPath,
     Retimed,
     RetimingError,
     ToppraRetimer,

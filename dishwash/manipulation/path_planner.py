@@ -22,9 +22,8 @@ from dishwash.manipulation.carried import (
     stream_model,
     without_held,
 )
-from dishwash.manipulation.messages import StepMemo, step_key
+from dishwash.manipulation.messages import JointPath, StepMemo, step_key
 from dishwash.manipulation.planning_model import densify
-from dishwash.manipulation.retiming import JointPath
 from dishwash.manipulation.rrt import rrt_connect
 
 logger = logging.getLogger(__name__)

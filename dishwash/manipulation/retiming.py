@@ -20,7 +20,7 @@ limit.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cache
 
 import numpy as np
@@ -31,7 +31,7 @@ from pydrake.multibody.tree import RevoluteJoint, SpatialInertia, UnitInertia
 from pydrake.systems.framework import LeafSystem
 from pydrake.trajectories import PathParameterizedTrajectory, PiecewisePolynomial, Trajectory
 
-from dishwash.manipulation.messages import StepMemo, TimedTrajectory
+from dishwash.manipulation.messages import JointPath, StepMemo, TimedTrajectory
 from dishwash.world.fr3 import (
     ACCELERATION_LIMIT,
     FR3_JOINTS,
@@ -92,59 +92,6 @@ class Retimed:
     duration: float
     grid: str
     optimal_duration: float
-
-
-@dataclass(frozen=True, eq=False)
-class JointPath:
-    """What the planner hands the retimer: a collision-free path through `waypoints` (N x 7
-    joint positions, rad) for executor step `step`, to start at sim time `start_time` and take
-    at least `min_duration` (s), with the hand at `opening` (m) under `force` (N). `failure` is
-    set (and the waypoints are meaningless) when no path was found."""
-
-    step: int = -1
-    start_time: float = 0.0
-    waypoints: np.ndarray = field(default_factory=lambda: np.zeros((1, 7)))
-    min_duration: float = 0.0
-    opening: float = 0.08
-    force: float = 40.0
-    failure: str | None = None
-    carrying: bool = False  # the hand holds an object (its load is taken out)
-    # for a carrying path, which waypoints hold the object in the air, off every support
-    # (None: all of them); the retimer turns the rest into `TimedTrajectory.supported`
-    air: np.ndarray | None = None
-    # s at each waypoint (non-decreasing): no stretch of the path is followed faster than
-    # its pace (`retime`): a maintained contact's is the demonstration's time, a retreat's
-    # its back-out at RETREAT_SPEED
-    pace: np.ndarray | None = None
-
-    def __post_init__(self):
-        waypoints = np.array(self.waypoints, dtype=float, ndmin=2)
-        if waypoints.ndim != 2 or waypoints.shape[1] != 7 or len(waypoints) == 0:
-            raise ValueError(f"JointPath.waypoints must be N x 7 (N >= 1), got shape "
-                             f"{np.shape(self.waypoints)}")
-        if not np.all(np.isfinite(waypoints)):
-            raise ValueError("JointPath.waypoints must be finite")
-        if not (np.isfinite(self.min_duration) and self.min_duration >= 0):
-            raise ValueError(f"JointPath.min_duration must be >= 0, got {self.min_duration}")
-        waypoints.flags.writeable = False
-        object.__setattr__(self, "waypoints", waypoints)
-        if self.pace is not None:
-            pace = np.array(self.pace, dtype=float)
-            if pace.shape != (len(waypoints),) or not np.all(np.isfinite(pace)):
-                raise ValueError(f"JointPath.pace must have one finite time per waypoint "
-                                 f"({len(waypoints)}), got shape {np.shape(self.pace)}")
-            if np.any(np.diff(pace) < 0):
-                raise ValueError("JointPath.pace must not decrease")
-            pace.flags.writeable = False
-            object.__setattr__(self, "pace", pace)
-        if self.air is not None:
-            air = np.array(self.air)
-            if air.shape != (len(waypoints),) or air.dtype != bool:
-                raise ValueError(f"JointPath.air must be one bool per waypoint "
-                                 f"({len(waypoints)}), got {air.dtype} of shape "
-                                 f"{np.shape(self.air)}")
-            air.flags.writeable = False
-            object.__setattr__(self, "air", air)
 
 
 def path_through(waypoints: np.ndarray, pace=None) -> PiecewisePolynomial:
