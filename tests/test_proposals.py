@@ -336,7 +336,6 @@ def test_every_grip_round_the_rim_comes_before_a_tilt(proposals):
     assert all(plain[:n]) and (not tilt or not plain[n])
 
 
-
 def _long_way(demo) -> list[KeyPose]:
     """The washed bowl with a longer way from the water to the rack: out of the stream, up
     and across, then above the rack and down into it."""

@@ -118,6 +118,8 @@ class Failure:
 
     def to_json(self) -> dict:
         return {"kind": self.kind, "step": self.step, "message": self.message}
+
+
 #: m: the running water's column as the planner keeps a held dish out of it once the dish is
 #: rinsed (the lab's stream is 9 mm across in radius, and the outlet is posed to about a
 #: centimetre); it falls this far below the outlet, past any sink's bottom.

@@ -61,7 +61,6 @@ class IkPathResult:
     failed_index: int | None = None
 
 
-
 def _readonly(a: np.ndarray) -> np.ndarray:
     a = np.array(a, dtype=float)
     a.setflags(write=False)

@@ -20,6 +20,7 @@ from dishwash.manipulation.reach import plan_reach
 
 logger = logging.getLogger(__name__)
 
+
 def plan_ik(request, proposals: list, models: PlanningModels, rng: np.random.Generator) -> IkPlan:
     """The IkSolver's algorithm for one PlanRequest."""
     step = request.step

@@ -93,7 +93,6 @@ def step_key(request) -> tuple:
     return (request.step, request.kind, request.start_time, request.label)
 
 
-
 @dataclass(frozen=True)
 class PlanRequest:
     """One step for the planners. `kind`: "reach" (tcp to the grasp: targets are the
@@ -176,4 +175,3 @@ class JointPath:
                                  f"{np.shape(self.air)}")
             air.flags.writeable = False
             object.__setattr__(self, "air", air)
-

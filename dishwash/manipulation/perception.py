@@ -438,4 +438,3 @@ class ScenePerception(LeafSystem):
             lambda p: self._robot.near(p, q, opening), self._workspace,
             priors=self._priors, time=context.get_time(), stride=self._stride,
             hinges=self._hinges))
-

@@ -386,9 +386,9 @@ def build_planning_model(*, X_WBase: RigidTransform, bodies: Sequence[MeshBody],
                 len(bodies), parts, 1e3 * (time.perf_counter() - start))
     return model
 
+
 def arm_vector(q, name: str) -> np.ndarray:
     q = np.asarray(q, dtype=float)
     if q.shape != (7,) or not np.all(np.isfinite(q)):
         raise ValueError(f"{name}: 7 finite joint positions expected, got {q!r}")
     return q
-

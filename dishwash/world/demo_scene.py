@@ -204,4 +204,3 @@ class DemoScene(WorldFacts, Diagram):
 
     def dirt_points(self, dish: str) -> tuple[np.ndarray, np.ndarray]:
         return self._world.washing.dirt_points(dish)
-

@@ -226,4 +226,3 @@ def get_dish(key: str) -> DishSpec:
         return DISHES[key]
     except KeyError:
         raise ValueError(f"unknown dish {key!r}; valid: {', '.join(sorted(DISHES))}") from None
-

@@ -102,4 +102,3 @@ class Faucet(LeafSystem):
         poses = output.get_mutable_value()
         poses.clear()
         poses.set_value(self._frame_id, X)
-

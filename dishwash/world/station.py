@@ -135,7 +135,6 @@ class SimStation(WorldFacts, Diagram):
         return self._scenario
 
 
-
 def make_sim_station(*, scenario: Scenario) -> SimStation:
     """The sim station for `scenario` (see `SimStation`)."""
     return SimStation(scenario)
