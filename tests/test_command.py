@@ -289,7 +289,7 @@ def _on_a_sagging_arm(q0: np.ndarray, sag) -> tuple:
 
 
 @pytest.mark.parametrize("sag, carrying, left", [(0.08, True, 0.0), (0.4, True, 0.4 - MAX_OFFSET),
-                                                (0.08, False, 0.08), ("limit", True, None)])
+                                                 (0.08, False, 0.08), ("limit", True, None)])
 def test_a_load_the_arm_does_not_know_is_taken_out(sag, carrying, left):
     """Held still at Q_READY with a load: while carrying, the measured position comes to
     the desired one within a few time constants (up to `MAX_OFFSET`), the stream within

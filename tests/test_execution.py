@@ -423,7 +423,7 @@ def test_in_the_water_a_bowl_keeps_its_turn_and_the_stream_goes_round_its_wall()
         return float(np.degrees(np.ptp(np.unwrap(azimuth))))
 
     q, why, reached = follow_ik(models, model, poses, q0, rng, free_axis=free_axis, wet=wet,
-                                 X_OG=X_OG)
+                                X_OG=X_OG)
     assert why == "" and len(reached) == len(poses)
     assert swept(q) > 380.0  # 396 demonstrated
     turns = np.unwrap([upright_turn(model.X_WG(qi).multiply(X_GO).rotation()) for qi in q])
@@ -458,8 +458,8 @@ def test_a_carried_step_whose_segment_collides_is_split(tmp_path):
     assert model.config_free(a) and model.config_free(b)
     assert not model.path_free(np.array([a, b]))
     q, air, wet, times, joined = fill_in(models, model, poses, [True, True], [False, False],
-                                          [1.0, 2.0], np.array([a, b]),
-                                          np.random.default_rng(0))
+                                         [1.0, 2.0], np.array([a, b]),
+                                         np.random.default_rng(0))
     assert not any(joined) and len(joined) == len(q)
     assert len(q) > 2 and len(air) == len(q) == len(wet) == len(times) and not any(wet)
     assert times[0] == 1.0 and times[-1] == 2.0 and np.all(np.diff(times) > 0)
@@ -467,12 +467,12 @@ def test_a_carried_step_whose_segment_collides_is_split(tmp_path):
     np.testing.assert_array_equal(q[-1], b)
     assert model.path_free(q)
     same, *_ = fill_in(models, free, poses, [True, True], [False, False], [1.0, 2.0],
-                        np.array([a, b]), np.random.default_rng(0))
+                       np.array([a, b]), np.random.default_rng(0))
     np.testing.assert_array_equal(same, [a, b])
     # a step whose way is left to RRT-Connect (`freed`) is not split
     left, *_, joined = fill_in(models, model, poses, [True, True], [False, False], [1.0, 2.0],
-                                np.array([a, b]), np.random.default_rng(0),
-                                joined=[False, True])
+                               np.array([a, b]), np.random.default_rng(0),
+                               joined=[False, True])
     np.testing.assert_array_equal(left, [a, b])
     assert joined == (False, True)
 
@@ -843,7 +843,7 @@ def test_a_push_whose_step_between_clear_configurations_collides_is_refused(box_
 
 
 def test_a_carry_that_takes_the_held_object_through_the_kitchen_is_refused(box_scene,
-                                                                             tmp_path):
+                                                                           tmp_path):
     """Lifted and carried sideways over a block that only the cube's underside meets (the
     arm and the fingers pass above it): the follow's IK succeeds, and the plan is still
     refused, in the IK, after every proposal was tried (the path planner used to refuse it
@@ -934,7 +934,7 @@ def _held_up(box_scene) -> tuple:
 
 
 def test_a_branch_change_rrt_cannot_join_gives_way_to_the_next_proposal(box_scene,
-                                                                         monkeypatch, caplog):
+                                                                        monkeypatch, caplog):
     """Each proposal's carry swings the first joint by 1.2 rad (a branch change): the IK
     solves them all (none does better) and joins them by RRT-Connect in turn before taking
     one, so a join that fails on the first proposal (bowl seed 1, stop 14: the whole step

@@ -266,7 +266,7 @@ def test_ik_reaches_a_reachable_pose(free_model):
 
 
 def test_ik_goes_on_from_the_next_guess_when_a_solve_throws(free_model, monkeypatch,
-                                                             caplog):
+                                                            caplog):
     """FCL's distance query may throw inside SNOPT (cup seed 6: GJK between two of the arm's
     capsules); that guess has no answer, the next is tried, and the pose is reached."""
     import dishwash.manipulation.ik as ik

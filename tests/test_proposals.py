@@ -289,7 +289,7 @@ def test_pose_proposer_without_poses():
 
 
 def test_dropped_proposals_lower_the_dish_in_the_stream_and_on_the_way_in_and_out(demo,
-                                                                                 proposals):
+                                                                                  proposals):
     """All of the drop under the stream; on the way from the support to the stream and
     back, a part of it growing with time; nothing where the dish stands."""
     _, _, out = proposals
@@ -343,7 +343,7 @@ def _long_way(demo) -> list[KeyPose]:
     rack = demo[-1].X_WO.translation()
     return [*demo[:4],
             KeyPose(4.5, RigidTransform(RollPitchYaw(0.6, 0.1, 0.3), [*STREAM_XY + [0.06, 0.0],
-                                                                     1.05])),
+                                                                      1.05])),
             demo[4],
             KeyPose(6.5, RigidTransform(R, rack + [0.0, 0.0, 0.1])),
             demo[5]]

@@ -274,7 +274,7 @@ def kept_out(stream, q, air, wet, over_jumps: bool = True, joined=()) -> bool:
     if out is None:
         return True
     return held_path_free(stream, np.asarray(q)[out:], tuple(air)[out:], over_jumps,
-                      tuple(joined)[out:])
+                          tuple(joined)[out:])
 
 
 def held_path_free(held, q, air, over_jumps: bool = True, joined=()) -> bool:

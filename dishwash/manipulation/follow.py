@@ -173,8 +173,8 @@ def in_water_turn(X_WO: RigidTransform, psi: float) -> RigidTransform:
 
 
 def follow_ik(models: PlanningModels, model, poses: list, q_start, rng, seeds=None,
-               free_axis=None, wet=None, X_OG: RigidTransform | None = None,
-               air=None, held: bool = False) -> tuple:
+              free_axis=None, wet=None, X_OG: RigidTransform | None = None,
+              air=None, held: bool = False) -> tuple:
     """IK along the dense tcp poses, each seeded from the last answer; where that fails or
     jumps, from `seeds[i]` if given (the reach's answer for the same pose), then a
     multi-start at that pose (the arm changes branch there, and the path planner joins the
@@ -244,7 +244,7 @@ def _raised_joins(models: PlanningModels, model, poses: list, q: list, reached: 
         i = j - 1
         while i >= 1 and air[i] and air[i - 1]:
             r = solve_path(models, model, [poses[i]], later[i + 1], rng, starts=1,
-                            min_distance=0.0, free_axis=free_axis)
+                           min_distance=0.0, free_axis=free_axis)
             if (not r.success or changes_branch(later[i + 1], r.q[0])
                     or not model.config_free(r.q[0])):
                 break
@@ -292,8 +292,8 @@ def plan_follow(request, proposals, models, rng) -> IkPlan:
             seeds = q_checked if (proposal.variant == checked and q_checked is not None
                                   and len(q_checked) == len(poses)) else None
             q, why, reached = follow_ik(models, model, poses, request.q_start, rng, seeds,
-                                         axis, wet if keep_turn else None, X_OG,
-                                         dry_poses(air, wet), held=not grasp.push)
+                                        axis, wet if keep_turn else None, X_OG,
+                                        dry_poses(air, wet), held=not grasp.push)
             if q is None and seeds is not None and not (in_water and keep_turn):
                 # The reach found this carry whole; solved again from other random starts it
                 # can fail (cup seed 9, stop 23: at dense pose 80 of 108, where the replay of
@@ -305,7 +305,7 @@ def plan_follow(request, proposals, models, rng) -> IkPlan:
             if q is not None:
                 # between the poses reached (turned about the free axis as the IK chose)
                 q, q_air, q_wet, q_times, q_joined = fill_in(models, model, reached, air, wet,
-                                                              times, q, rng, joined=joined)
+                                                             times, q, rng, joined=joined)
                 plan = IkPlan(request.step, q, grasp, tried=tried, air=q_air, wet=q_wet,
                               times=q_times, kept_turn=keep_turn and any(wet),
                               joined=q_joined if any(q_joined) else ())
@@ -315,8 +315,8 @@ def plan_follow(request, proposals, models, rng) -> IkPlan:
                     # next may not
                     why = "the held object collides while it is carried"
                 elif not kept_out(stream_model(request, request.bodies, grasp.width, models),
-                                   plan.q, plan.air, plan.wet, over_jumps=False,
-                                   joined=plan.joined):
+                                  plan.q, plan.air, plan.wet, over_jumps=False,
+                                  joined=plan.joined):
                     why = "rinsed, the held object passes under the stream again"
                 else:
                     clear.append((branch_changes(plan.q), proposal, plan))
@@ -341,7 +341,7 @@ def plan_follow(request, proposals, models, rng) -> IkPlan:
 
 
 def fill_in(models: PlanningModels, model, poses: list, air: list, wet: list, times: list,
-             q: np.ndarray, rng, depth: int = FILL_DEPTH, joined=None) -> tuple:
+            q: np.ndarray, rng, depth: int = FILL_DEPTH, joined=None) -> tuple:
     """The follow's configurations with the tcp pose halfway between two added wherever the
     straight joint segment between their answers collides: each answer is clear, the way
     between them need not be (the path planner's fine check refused the home bowl's carry

@@ -52,7 +52,7 @@ def plan_path(request, plan: IkPlan, models: PlanningModels, rng: np.random.Gene
     message = dict(step=request.step, start_time=request.start_time, opening=request.opening,
                    force=request.force, min_duration=request.min_duration,
                    carrying=request.kind == "follow" and any(b.parent == "hand"
-                                                              for b in request.bodies))
+                                                             for b in request.bodies))
     if plan.step != request.step:
         return JointPath(**message, failure="other: the IK plan is for another step")
     if plan.failure is not None:

@@ -59,7 +59,7 @@ def _reachable(models: PlanningModels, model, X_WG, seeds, rng, free_axis=None, 
     r = None
     for seed in seeds:
         r = solve_path(models, model, [X_WG], seed, rng, starts=2, min_distance=0.0,
-                        free_axis=free_axis)
+                       free_axis=free_axis)
         if r.success:
             return r
     for seed in seeds if air else ():
@@ -141,8 +141,8 @@ def _try_pair(request, proposal, grasp, models, rng, tried: int, reasons: list,
     # The grasp first (the hardest pose, near the support), then back out along
     # the approach, each seeded from the last: the path in is that, reversed.
     r = solve_path(models, reach_model, grasp.approach(X_WG)[::-1],
-                    request.q_start if q_seed is None else q_seed,
-                    rng, starts=6)
+                   request.q_start if q_seed is None else q_seed,
+                   rng, starts=6)
     if not r.success:
         reasons.append(f"{r.reason} at approach pose {r.failed_index}")
         return None
@@ -156,7 +156,7 @@ def _try_pair(request, proposal, grasp, models, rng, tried: int, reasons: list,
         reasons.append("the approach collides between its poses")
         return None
     follow = sliding_poses([k.X_WO.multiply(X_OG) for k in proposal.poses[1:]], X_WG,
-                      grasp.push)
+                           grasp.push)
     if follow:
         # carried, the object is in the hand, not where it stood
         carry_bodies = _carry_bodies(request)
@@ -177,12 +177,12 @@ def _try_pair(request, proposal, grasp, models, rng, tried: int, reasons: list,
         dense, air, wet, times, joined = dense_poses(proposal.poses, X_OG)
         dense, dry = sliding_poses(dense, X_WG, grasp.push), dry_poses(air, wet)
         q_carry, why, reached = follow_ik(models, carry, dense, r.q[-1], rng,
-                                           free_axis=axis, wet=wet, X_OG=X_OG,
-                                           air=dry, held=not grasp.push)
+                                          free_axis=axis, wet=wet, X_OG=X_OG,
+                                          air=dry, held=not grasp.push)
         if why and axis is not None and any(wet):  # as the follow falls back
             q_carry, why, reached = follow_ik(models, carry, dense, r.q[-1], rng,
-                                               free_axis=axis, air=dry,
-                                               held=not grasp.push)
+                                              free_axis=axis, air=dry,
+                                              held=not grasp.push)
         if why:
             reasons.append(f"carrying: {why}")
             return None
@@ -214,7 +214,7 @@ def _try_pair(request, proposal, grasp, models, rng, tried: int, reasons: list,
                 return None
             stream = stream_model(request, in_hand, grasp.width, models)
             if not kept_out(stream, q_in, air_in, wet_in, over_jumps=False,
-                             joined=joined_in):
+                            joined=joined_in):
                 reasons.append("carrying: rinsed, the object passes under the stream "
                                "again")
                 return None
