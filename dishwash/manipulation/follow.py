@@ -59,13 +59,23 @@ def solve_path(models: PlanningModels, model, poses: list, q_seed, rng, **kw):
     # the elbow elsewhere, which may be clear where the first answer was not.
     seeds = [q_seed, *rng.uniform(kinematic.lower, kinematic.upper,
                                   size=(KINEMATIC_RETRIES if len(poses) == 1 else 0, 7))]
+    unreached = None
     for seed in seeds:
         r = solve_ik_path(kinematic, poses, seed, rng=rng, **kw)
         if not r.success:
-            break  # the tcp pose itself is out of reach: other seeds found none either
+            unreached = r  # the tcp pose itself is out of reach: other seeds find none either
+            break
         if all(model.config_free(q) for q in r.q):
             return r
-    return solve_ik_path(model, poses, q_seed, rng=rng, **kw)
+    constrained = solve_ik_path(model, poses, q_seed, rng=rng, **kw)
+    if unreached is not None and constrained.success:
+        # Where the robot alone reached nothing, the constrained IK is most of a trial's time
+        # (a py-spy profile of cup seed 1's first 17 minutes, stop 50: 43 % of the samples in
+        # it, after a miss or a collision of the robot alone); how often it then reaches
+        # the pose is what this counts.
+        logger.info("IK: the robot alone reached no answer (%s); the distance-constrained "
+                    "IK did", unreached.reason)
+    return constrained
 
 
 def _tilts(X_WG: RigidTransform) -> list[RigidTransform]:
