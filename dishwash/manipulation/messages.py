@@ -14,7 +14,7 @@ from pydrake.trajectories import Trajectory
 
 from dishwash.world.fr3 import HAND_MAX_OPENING
 
-GRASP_FORCE = 40.0  # N
+GRASP_FORCE = 40.0  # N: the hand's force on what it holds (a request's, a path's default)
 
 
 @dataclass(frozen=True)
@@ -135,8 +135,8 @@ class JointPath:
     start_time: float = 0.0
     waypoints: np.ndarray = field(default_factory=lambda: np.zeros((1, 7)))
     min_duration: float = 0.0
-    opening: float = 0.08
-    force: float = 40.0
+    opening: float = HAND_MAX_OPENING
+    force: float = GRASP_FORCE
     failure: str | None = None
     carrying: bool = False  # the hand holds an object (its load is taken out)
     # for a carrying path, which waypoints hold the object in the air, off every support
