@@ -388,6 +388,8 @@ def build_planning_model(*, X_WBase: RigidTransform, bodies: Sequence[MeshBody],
 
 
 def arm_vector(q, name: str) -> np.ndarray:
+    """q as a float (7,) array of the arm's joints (IK seeds, RRT-Connect's ends); a
+    ValueError naming the argument `name` otherwise."""
     q = np.asarray(q, dtype=float)
     if q.shape != (7,) or not np.all(np.isfinite(q)):
         raise ValueError(f"{name}: 7 finite joint positions expected, got {q!r}")
