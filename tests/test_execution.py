@@ -25,7 +25,7 @@ from dishwash.manipulation.carried import (
     join_jumps,
     sweep,
 )
-from dishwash.manipulation.execution import SHORT, PolicyExecutor, Progress
+from dishwash.manipulation.execution import SHORT, PolicyExecutor
 from dishwash.manipulation.follow import (
     AIR_TILT,
     _raised_joins,
@@ -42,6 +42,7 @@ from dishwash.manipulation.ik_solver import plan_ik
 from dishwash.manipulation.messages import MeshBody, PlanRequest, TimedTrajectory
 from dishwash.manipulation.path_planner import plan_path
 from dishwash.manipulation.perception import SceneObservation
+from dishwash.manipulation.progress import Progress
 from dishwash.manipulation.proposals import OVER, KeyPose, propose
 from dishwash.manipulation.reach import _reachable
 from dishwash.manipulation.trajectory import (

@@ -152,7 +152,8 @@ def test_the_executor_sets_down_on_the_rack_it_finds_or_does_not_pick_up(tmp_pat
 
     from pydrake.math import RigidTransform as X
 
-    from dishwash.manipulation.execution import PolicyExecutor, Progress
+    from dishwash.manipulation.execution import PolicyExecutor
+    from dishwash.manipulation.progress import Progress
     from dishwash.world.fr3 import Q_READY
 
     policy, root = _policy_setting_down_on_the_lab_rack(tmp_path)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import logging
 import tempfile
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -31,16 +31,13 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
-from dishwash.fileio import atomic_write
-from dishwash.manipulation.grasps import Grasp, grasps_at, push_contacts
+from dishwash.manipulation.environment import TSDF_VOXEL, planning_environment
+from dishwash.manipulation.grasps import grasps_at, push_contacts
 from dishwash.manipulation.messages import GRASP_FORCE, MeshBody, PlanRequest, TimedTrajectory
 from dishwash.manipulation.perception import (
-    FIXTURE_CLEARANCE,
-    FIXTURES,
     IN_ENVIRONMENT,
-    flatten_supports,
-    unseen_near,
 )
+from dishwash.manipulation.progress import Failure, Progress
 from dishwash.manipulation.proposals import KeyPose
 from dishwash.manipulation.trajectory import (
     carried,
@@ -57,8 +54,8 @@ from dishwash.manipulation.trajectory import (
     support_reference,
     support_top,
 )
-from dishwash.vision.fusion import Workspace, tsdf_fuse, tsdf_surface
-from dishwash.vision.models import PLANNING_PARTS, build_meshes, environment_model
+from dishwash.vision.fusion import tsdf_fuse
+from dishwash.vision.models import environment_model
 from dishwash.vision.support import MIN_FITNESS as SUPPORT_FIT
 from dishwash.vision.support import MIN_SCORE as SUPPORT_SCORE
 from dishwash.vision.support import find_support, support_template
@@ -66,23 +63,7 @@ from dishwash.world.fr3 import HAND_MAX_OPENING
 
 logger = logging.getLogger(__name__)
 
-FAILURES = ("pose_estimation", "motion_planning", "grasp", "other")
-TRIM = 0.015  # m: environment mesh faces farther than this from its cloud are not there
 SURVEY_FRAMES = 5  # camera frames fused into the environment model
-TSDF_VOXEL = 0.01  # m
-FINE_MARGIN = 0.1  # m round the fixtures where the kitchen is decomposed finely
-# m: there, its surface is the fused volume's own at this voxel and truncation. Bowl seed 7
-# (stop 41): from the kitchen's Poisson surface, 32 % of the faucet's parts stood more than
-# 6 mm off the true faucet, 11 % more than 15 mm, and every lever push met them beside the
-# spout (52 grasps, 83 pairs tried); from this, 8 % and 1 %, the true faucet outside them by
-# 5 mm on 1 % of it (5 % before), and the first pair tried pushed the lever.
-FINE_VOXEL, FINE_TRUNCATION = 0.005, 0.015
-# m the faucet's parts (those in that box) are grown by. Seen from the front, its 22 mm column
-# comes out as a shell, cut back by the lever's keep-out: on cup seed 2 the true column and
-# spout stood up to 13 mm outside the reconstruction beside the lever and 21 mm at the back.
-# Planned 3 mm clear of it, the hand passed 0.2 mm from the true faucet reaching for the lever
-# (and so did link 7 carrying bowl seed 5); grown by 5 mm, 2.5 mm at least on both.
-FIXTURE_GROWTH = 0.005
 CLOSE_TIME = 1.2  # s for the fingers to close (or open) and settle
 RETREAT = 0.08  # m back along the approach after letting go
 SETTLE = 0.3  # s after a motion's end before the next step
@@ -110,55 +91,10 @@ MIN_OPENING = 0.003  # m: a hand closed further than this holds nothing
 RELEASE_SPARE = 0.012
 
 
-@dataclass(frozen=True)
-class Failure:
-    kind: str  # one of FAILURES
-    step: str  # e.g. "make_contact bowl"
-    message: str
-
-    def to_json(self) -> dict:
-        return {"kind": self.kind, "step": self.step, "message": self.message}
-
-
 #: m: the running water's column as the planner keeps a held dish out of it once the dish is
 #: rinsed (the lab's stream is 9 mm across in radius, and the outlet is posed to about a
 #: centimetre); it falls this far below the outlet, past any sink's bottom.
 STREAM_RADIUS, STREAM_LENGTH = 0.02, 0.6
-
-
-@dataclass(frozen=True)
-class Progress:
-    """The executor's state."""
-
-    primitive: int = 0
-    phase: str = "start"  # start, reach, close, follow, open, retreat, recover, done, failed
-    step: int = 0
-    request: PlanRequest = field(default_factory=PlanRequest)
-    poses: dict = field(default_factory=dict)  # latched object poses
-    first: dict = field(default_factory=dict)  # each object's pose when first perceived
-    previous: dict = field(default_factory=dict)  # last PoseEstimates
-    environment: tuple = ()  # MeshBody of the reconstructed environment
-    # objects taken half a turn about their long axis from how they are seen (`SHORT`)
-    flipped: tuple = ()
-    # the last push: (object, its make contact's index, its latched pose, the hinge axis in
-    # that pose's frame, the turn it was to make), checked at the next look (`_check_push`)
-    pushed: tuple = ()
-    # {reference: X_delta} of what each set-down is on, found here (`vision.support`), and
-    # {reference: why} of those not found
-    supports: dict = field(default_factory=dict)
-    unsupported: dict = field(default_factory=dict)
-    survey: tuple = ()  # the first frames' SceneObservations, before it is built
-    grasp: Grasp | None = None
-    carry: tuple = ()  # the carry the reach checked with the grasp (`IkPlan.carry`)
-    held: float = 0.0  # m: the hand's opening when it closed on the object (0: not closed)
-    failure: Failure | None = None  # the first
-    failures: tuple = ()  # all of them
-    given_up: tuple = ()  # objects whose make contact failed: their later ones are skipped
-    log: tuple = ()  # (time, text)
-
-    def logged(self, t: float, text: str) -> Progress:
-        logger.info("%.2f s: %s", t, text)
-        return replace(self, log=(*self.log, (round(t, 3), text)))
 
 
 class PolicyExecutor(LeafSystem):
@@ -398,38 +334,12 @@ class PolicyExecutor(LeafSystem):
             # what the dishes are set down on, found as the cameras see it (flattened onto
             # the counter's plane, the rack's tray and wires are not there)
             p = self._find_supports(p, t, environment_model(fused, []).cloud.points)
-            cloud = environment_model(flatten_supports(fused), [])
-            fixtures = [X.translation() for o, X in poses.items() if o in FIXTURES]
-            boxes = [(np.min(fixtures, axis=0) - FINE_MARGIN,
-                      np.max(fixtures, axis=0) + FINE_MARGIN)] if fixtures else []
-            # round the fixtures, the fine volume's own surface (`tsdf_surface`)
-            fine = tsdf_surface(views, Workspace(*map(tuple, boxes[0])), FINE_VOXEL,
-                                FINE_TRUNCATION) if boxes else None
-            # The fixtures that move (the lever), as posed: the hole they leave in the
-            # kitchen's surface stays open (they are bodies of their own).
-            fixture_points = np.vstack([np.zeros((0, 3))] + [
-                poses[o].multiply(self._meshes[o].vertices.T).T
-                for o in poses if o in FIXTURES and o not in IN_ENVIRONMENT and o in self._meshes])
-            files = build_meshes(cloud, self._work, PLANNING_PARTS, trim=TRIM,
-                                 fine_boxes=boxes,
-                                 keep_out=(fixture_points, FIXTURE_CLEARANCE),
-                                 fine_grow=FIXTURE_GROWTH,
-                                 support_boxes=set_down_boxes(self.primitives, p.supports),
-                                 fine_surface=fine)
-            # and the space round the lever that no camera saw (`unseen_near`)
-            parts = [trimesh.load(f, force="mesh") for f in files.parts]
-            unseen = [part for o in poses if o in FIXTURES and o not in IN_ENVIRONMENT
-                      and o in self._meshes for part in unseen_near(
-                          [seen.depths for seen in (*p.survey, scene)],
-                          self._meshes[o].copy().apply_transform(poses[o].GetAsMatrix4()),
-                          parts)]
-            unseen_files = [self._work / f"unseen_part{i:02d}.obj" for i in range(len(unseen))]
-            for f, part in zip(unseen_files, unseen, strict=True):
-                atomic_write(f, trimesh.exchange.obj.export_obj(part))
-            p = replace(p, survey=(), environment=(MeshBody("environment", tuple(
-                str(f) for f in [*files.parts, *unseen_files]), RigidTransform(), "world"),))
-            p = p.logged(t, f"environment model from {len(cloud.cloud)} points: "
-                         f"{len(files.parts)} convex parts, {len(unseen)} unseen")
+            env = planning_environment(fused, views, [seen.depths for seen in (*p.survey, scene)],
+                                       poses, self._meshes, self._work,
+                                       set_down_boxes(self.primitives, p.supports))
+            p = replace(p, survey=(), environment=(env.body,))
+            p = p.logged(t, f"environment model from {env.points} points: "
+                         f"{env.parts} convex parts, {env.unseen} unseen")
         return p.logged(t, "perceived " + ", ".join(
             f"{o} at {np.round(X.translation(), 3).tolist()}" for o, X in poses.items()))
 
