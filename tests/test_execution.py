@@ -111,6 +111,39 @@ def test_the_trajectory_follows_the_references_of_the_new_scene():
     assert poses[1].touching == ("environment",)  # the instant it lifts off
 
 
+def _tipped_before_the_lift() -> dict:
+    """`_maintain` as `carried` has it (lifted off where it stood at 1.5 s), with the
+    demonstration's fingers tipping the bowl 0.1 rad on the counter at 1.25 s."""
+    maintain = _maintain()
+    tipped = RigidTransform(RotationMatrix.MakeXRotation(0.1), [0.2, -0.4, 0.9])
+    maintain["parameters"]["waypoints"].insert(1, {"time": 1.25, "X_WO": _m(tipped)})
+    return carried([maintain], supports=False)[0]
+
+
+def test_a_held_object_kept_still_stays_where_it_stands_until_it_is_lifted():
+    """`still`: the key poses before the lift are the latched pose itself (as demonstrated,
+    the one at 1.25 s is tipped 0.1 rad); from the lift on, the poses are as demonstrated."""
+    maintain = _tipped_before_the_lift()
+    start_now = RigidTransform(RotationMatrix.MakeZRotation(0.3), [0.25, -0.38, 0.9])
+    refs_now = {"environment": RigidTransform(), "water": OUTLET_DEMO, "outlet": OUTLET_DEMO}
+    refs = (refs_now, dict(refs_now))
+    shown = object_trajectory(maintain, start_now, *refs, "none")
+    still = object_trajectory(maintain, start_now, *refs, "none", still=True)
+    assert [k.time for k in still] == [k.time for k in shown] == [1.0, 1.25, 1.5, 2.0, 3.0, 5.0]
+    assert shown[1].X_WO.rotation().InvertAndCompose(start_now.rotation()).ToAngleAxis() \
+        .angle() == pytest.approx(0.1)
+    for k in still[:2]:
+        np.testing.assert_allclose(k.X_WO.GetAsMatrix4(), start_now.GetAsMatrix4(), atol=1e-12)
+    for a, b in zip(shown[2:], still[2:], strict=True):
+        np.testing.assert_allclose(a.X_WO.GetAsMatrix4(), b.X_WO.GetAsMatrix4(), atol=1e-12)
+        assert a.touching == b.touching
+    # nothing lifted (a pushed lever, or a dish never on its support): nothing changes
+    pushed = _maintain()
+    for k, a in zip(object_trajectory(pushed, start_now, *refs, "none", still=True),
+                    object_trajectory(pushed, start_now, *refs, "none"), strict=True):
+        np.testing.assert_allclose(k.X_WO.GetAsMatrix4(), a.X_WO.GetAsMatrix4())
+
+
 def _rack_refs(rack: RigidTransform, C_demo: RigidTransform, outlet_now: RigidTransform
                ) -> tuple[dict, dict]:
     """(references now, in the demonstration) with the support `rack` (X_delta) under the
@@ -1201,6 +1234,42 @@ def test_after_a_failure_the_failed_objects_later_primitives_are_skipped(tmp_pat
     assert p.phase == "retreat" and p.given_up == () and p.primitive == 1
     p = fail(p, 2)
     assert p.phase == "retreat" and p.given_up == ("outlet",) and p.primitive == 2
+
+
+def test_a_dish_whose_carry_is_out_of_reach_is_reached_again_kept_still_until_lifted(
+        tmp_path):
+    """Fork seed 4 (stop 49): the carry's first key pose, the demonstration's fork tipped on
+    the counter by the closing pinch, was out of reach. A held dish's reach that fails in
+    motion planning is requested once more with the dish kept still where it stands until it
+    is lifted (`object_trajectory`'s `still`); failing again, it fails."""
+    policy, root = _tiny_policy(tmp_path)
+    policy["primitives"][0]["parameters"]["contact_locations_O"] = [[0.025, 0, 0.0]]
+    policy["primitives"].append(_tipped_before_the_lift())
+    executor = PolicyExecutor(policy, root, q_home=Q_READY, work_dir=tmp_path / "work")
+    context = executor.CreateDefaultContext()
+    executor.GetInputPort("fr3.position_measured").FixValue(context, Q_READY)
+    executor.GetInputPort("hand.state_measured").FixValue(context, [0.08, 0.0])
+    traj = executor.GetInputPort("trajectory")
+    X_now = RigidTransform([0.25, -0.38, 0.9])
+    reaching = executor._reach(context, Progress(poses={"bowl": X_now}, step=1), 2.0, Q_READY)
+    assert reaching.phase == "reach" and reaching.step == 2
+    assert not reaching.request.poses[1].X_WO.IsExactlyEqualTo(X_now)  # tipped, as shown
+    traj.FixValue(context, TimedTrajectory(step=2, failure="motion planning: no proposal "
+                                                           "lets the arm reach the bowl"))
+    again = executor._advance(context, reaching, 3.0)
+    assert again.phase == "reach" and again.step == 3 and again.still == ("bowl",)
+    assert again.failure is None and "kept still" in again.log[-1][1]
+    assert [k.time for k in again.request.poses] == [3.0, 1.25, 1.5, 2.0, 3.0, 5.0]
+    assert again.request.poses[1].X_WO.IsExactlyEqualTo(X_now)
+    for a, b in zip(reaching.request.poses[2:], again.request.poses[2:], strict=True):
+        assert a.X_WO.IsExactlyEqualTo(b.X_WO)
+    traj.FixValue(context, TimedTrajectory(step=3, failure="motion planning: no proposal "
+                                                           "lets the arm reach the bowl"))
+    failed = executor._advance(context, again, 4.0)
+    assert failed.failure.kind == "motion_planning" and failed.phase == "failed"
+    # other failures are not tried again
+    traj.FixValue(context, TimedTrajectory(step=2, failure="grasp: the hand closed on nothing"))
+    assert executor._advance(context, reaching, 3.0).failure.kind == "grasp"
 
 
 def test_the_hand_lets_go_a_little_wider_than_what_it_closed_on(tmp_path):

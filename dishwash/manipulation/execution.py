@@ -45,6 +45,7 @@ from dishwash.manipulation.trajectory import (
     hinge_axis,
     hinge_turn,
     holds_object,
+    lift_time,
     matrix,
     object_trajectory,
     push_direction,
@@ -292,6 +293,9 @@ class PolicyExecutor(LeafSystem):
                     or "no path" in done else "other"
                 if "grasp" in done:
                     kind = "grasp"
+                if kind == "motion_planning" and (again := self._reach_still(
+                        context, p, t, done)) is not None:
+                    return again
                 return self._fail(context, p, t, kind, done)
             if not done:
                 return p
@@ -522,6 +526,23 @@ class PolicyExecutor(LeafSystem):
                                 label=f"reach the {obj}")
         return replace(p, phase="reach", step=p.step + 1, request=request)
 
+    def _reach_still(self, context, p: Progress, t: float, why: str) -> Progress | None:
+        """A held dish's reach that found no way to carry it as the demonstration moved it
+        is made once more with the dish kept still where it stands until it is lifted: fork
+        seed 4 (stop 49) was out of reach only at the carry's first key pose, the
+        demonstration's fork tipped 5.7 degrees on the counter by the closing pinch. None
+        where there is no such other carry (the object is not held, or not lifted, or was
+        reached that way already)."""
+        maintain = self._maintain_for(p.primitive)
+        obj = self.primitives[p.primitive]["object"]
+        if (p.phase != "reach" or not holds_object(obj) or obj in p.still or maintain is None
+                or lift_time(maintain) is None):
+            return None
+        p = replace(p, still=(*p.still, obj)).logged(
+            t, f"the reach found no carry of the {obj} as demonstrated ({why}); reached "
+            f"again with it kept still where it stands until it is lifted")
+        return self._reach(context, p, t, self._end_q(context))
+
     def _stream(self, p: Progress) -> tuple | None:
         if "outlet" not in p.poses:
             return None
@@ -551,7 +572,7 @@ class PolicyExecutor(LeafSystem):
             if hinged and obj in p.first else None
         return object_trajectory(maintain, X_WO, self._refs_now(p), self._demo_refs,
                                  self._policy["objects"][obj]["symmetry"], hinged=hinged,
-                                 rest=rest)
+                                 rest=rest, still=obj in p.still)
 
     def _refs_now(self, p: Progress) -> dict:
         refs = {"environment": RigidTransform(),

@@ -39,6 +39,9 @@ class Progress:
     environment: tuple = ()  # MeshBody of the reconstructed environment
     # objects taken half a turn about their long axis from how they are seen (`SHORT`)
     flipped: tuple = ()
+    # held objects carried still where they stand until lifted (`object_trajectory`'s
+    # `still`), after their reach found no carry as the demonstration moved them
+    still: tuple = ()
     # the last push: (object, its make contact's index, its latched pose, the hinge axis in
     # that pose's frame, the turn it was to make), checked at the next look (`_check_push`)
     pushed: tuple = ()

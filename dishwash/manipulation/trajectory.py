@@ -192,11 +192,13 @@ def _along(c0: np.ndarray, c1: np.ndarray, p: np.ndarray, in_time: float) -> flo
 
 def object_trajectory(primitive: dict, X_WO_now: RigidTransform, references_now: dict,
                       references_demo: dict, symmetry: str, hinged: bool = False,
-                      rest: tuple | None = None) -> list[KeyPose]:
+                      rest: tuple | None = None, still: bool = False) -> list[KeyPose]:
     """The maintained contact's key poses carried into this scene (see the module
     docstring); the first is the object's latched pose itself. A `hinged` object's turns
     are about one axis (`about_one_axis`), by `push_turn` of the demonstrated ones; `rest`
-    is its pose before anything turned it, (in this scene, in the demonstration)."""
+    is its pose before anything turned it, (in this scene, in the demonstration). `still`:
+    a held object is kept at its latched pose until it is lifted (`lift_time`), not moved
+    as the demonstration's fingers moved it on its support before then."""
     params = primitive["parameters"]
     start = float(primitive["start"])
     demo = [(float(w["time"]), matrix(w["X_WO"])) for w in params.get("waypoints", [])]
@@ -233,7 +235,18 @@ def object_trajectory(primitive: dict, X_WO_now: RigidTransform, references_now:
                 c0, c1, X.translation(), (t - t0) / max(t1 - t0, 1e-9)))
         out.append(KeyPose(t, X_now, _touching(events, t, params.get("contact_set_start", []))))
     out[0] = KeyPose(out[0].time, X_now0, out[0].touching)
+    lift = lift_time(primitive) if still else None
+    if lift is not None:
+        out = [KeyPose(k.time, X_now0, k.touching) if k.time < lift else k for k in out]
     return out
+
+
+def lift_time(primitive: dict) -> float | None:
+    """When a held object is lifted off where it stood (its event whose reference is
+    None, `carried`); None if it is not."""
+    lifts = [float(e["time"]) for e in primitive["parameters"].get("events", [])
+             if "reference" in e and e["reference"] is None]
+    return min(lifts) if lifts else None
 
 
 def _part_tops(parts: tuple) -> np.ndarray:
