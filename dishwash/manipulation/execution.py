@@ -34,9 +34,7 @@ from pydrake.systems.framework import LeafSystem
 from dishwash.manipulation.environment import TSDF_VOXEL, planning_environment
 from dishwash.manipulation.grasps import grasps_at, push_contacts
 from dishwash.manipulation.messages import GRASP_FORCE, MeshBody, PlanRequest, TimedTrajectory
-from dishwash.manipulation.perception import (
-    IN_ENVIRONMENT,
-)
+from dishwash.manipulation.perception import IN_ENVIRONMENT
 from dishwash.manipulation.progress import Failure, Progress
 from dishwash.manipulation.proposals import KeyPose
 from dishwash.manipulation.trajectory import (
