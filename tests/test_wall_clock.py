@@ -8,7 +8,7 @@ import pytest
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import LeafSystem
 
-from dishwash.manipulation.run import WallClockLimit, wall_clock
+from dishwash.manipulation.run import WallClockLimit, unfinished, wall_clock
 
 
 class _Slow(LeafSystem):
@@ -80,3 +80,13 @@ def test_a_timer_set_before_is_put_back():
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0.0)
         signal.signal(signal.SIGALRM, handler)
+
+
+def test_an_unfinished_run_names_its_step_or_the_first_perception():
+    assert unfinished("follow bowl", True, 60.0, 400.0) == {
+        "kind": "other", "step": "follow bowl",
+        "message": "stopped after 60 s of wall-clock time"}
+    # stopped before any step was requested (`wash`'s home run from an empty cache)
+    assert unfinished("", True, 60.0, 400.0)["step"] == "the first perception"
+    assert unfinished("reach lever", False, None, 400.0)["message"] == (
+        "not done after 400 s of simulated time")

@@ -50,6 +50,15 @@ TIME_LIMIT = 450.0
 CHECK_PERIOD = 0.5  # s between checks whether the executor is done
 
 
+def unfinished(step: str, timed_out: bool, wall_limit, time_limit: float) -> dict:
+    """The `failure` of a run that neither finished nor failed: stopped by the wall clock,
+    or out of simulated time. `step` is the request's label; none yet (stopped in the first
+    perception, as `wash`'s home run from an empty cache is) names the perception."""
+    message = (f"stopped after {wall_limit:.0f} s of wall-clock time" if timed_out
+               else f"not done after {time_limit:.0f} s of simulated time")
+    return {"kind": "other", "step": step or "the first perception", "message": message}
+
+
 class WallClockLimit(BaseException):
     """The run's wall-clock limit has passed. A BaseException, so that the planners'
     `except Exception` (a failed step) does not take it for their own failure."""
@@ -276,12 +285,8 @@ def run(*, policy, scenario: Scenario, segmenter: str = "color", prompts: dict |
         dish = tasks.dish_at_end(tasks.GetMyContextFromRoot(context))
         samples = systems["command_log"].FindLog(context).data().T
     failure = status.failure.to_json() if status.failure else None
-    if failure is None and timed_out:
-        failure = {"kind": "other", "step": status.request.label,
-                   "message": f"stopped after {wall_limit:.0f} s of wall-clock time"}
-    if failure is None and status.phase != "done":
-        failure = {"kind": "other", "step": status.request.label,
-                   "message": f"not done after {time_limit:.0f} s of simulated time"}
+    if failure is None and (timed_out or status.phase != "done"):
+        failure = unfinished(status.request.label, timed_out, wall_limit, time_limit)
     violations = limit_violations(samples) if len(samples) > 3 else {"total": 0}
     seconds["total"] = time.perf_counter() - t0
     return RunResult({c: bool(success[c]) for c in COLUMNS}, failure, violations["total"],
