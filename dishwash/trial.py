@@ -43,11 +43,11 @@ CUP_HANDLE = 0.03  # m the handle reaches beyond a cup's rim (dishes.cup_handle_
 
 def failed_result(step: str, message: str) -> dict:
     """The result of a trial that could not start: nothing succeeded, failure kind "other"."""
+    from dishwash.manipulation.progress import Failure
     from dishwash.manipulation.run import RunResult
     from dishwash.world.tasks import COLUMNS
 
-    return RunResult({c: False for c in COLUMNS}, {"kind": "other", "step": step,
-                                                   "message": message},
+    return RunResult({c: False for c in COLUMNS}, Failure("other", step, message).to_json(),
                      0, {"total": 0}, [], {}, 0.0).to_json()
 
 

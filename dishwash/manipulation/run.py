@@ -33,6 +33,7 @@ from dishwash.manipulation.execution import PolicyExecutor
 from dishwash.manipulation.ik_solver import IkSolver
 from dishwash.manipulation.path_planner import RrtConnectPlanner
 from dishwash.manipulation.perception import ScenePerception, model_cloud
+from dishwash.manipulation.progress import Failure
 from dishwash.manipulation.proposals import PoseProposer
 from dishwash.manipulation.retiming import ToppraRetimer, tracking_acceleration_limits
 from dishwash.manipulation.trajectory import hinge_axis, holds_object, matrix
@@ -56,7 +57,7 @@ def unfinished(step: str, timed_out: bool, wall_limit, time_limit: float) -> dic
     perception, as `wash`'s home run from an empty cache is) names the perception."""
     message = (f"stopped after {wall_limit:.0f} s of wall-clock time" if timed_out
                else f"not done after {time_limit:.0f} s of simulated time")
-    return {"kind": "other", "step": step or "the first perception", "message": message}
+    return Failure("other", step or "the first perception", message).to_json()
 
 
 class WallClockLimit(BaseException):
